@@ -53,3 +53,34 @@ def test_agent_alone_equals_agent_in_mixed_population(tmp_path):
   assert len(rows_p) == len(rows_a) > 0
   for rp, ra in zip(rows_p, rows_a, strict=True):
     assert rp["env_steps"] == ra["env_steps"] and rp["return"] == ra["return"]
+
+
+def _params(trainer):
+  return [
+    torch.cat([v.detach().reshape(-1) for v in (*st.actor.values(), *st.critic.values())]).cpu()
+    for st in trainer.population.states
+  ]
+
+
+def test_trainers_run_together_equal_their_runs_alone(tmp_path, device):
+  """`run_together` interleaves iterations (own CUDA stream each); results equal separate runs."""
+  import dataclasses
+
+  from bitterwarp.trainer.loop import run_together
+
+  a = dataclasses.replace(_cfg(tmp_path / "a", ("none+none+none", "cdq+ln+res"), (3, 4)), device=device)
+  b = dataclasses.replace(
+    _cfg(tmp_path / "b", ("top+sn+redo",), (5,)), device=device, replay_ratio=3, total_steps=90
+  )
+  ta, tb = Trainer(a), Trainer(b)
+  out = run_together([ta, tb])
+  assert all(isinstance(o, dict) for o in out), out
+  assert out[0]["env_steps"] == 120 and out[1]["env_steps"] == 90
+  ra = Trainer(dataclasses.replace(a, out_dir=str(tmp_path / "a2")))
+  rb = Trainer(dataclasses.replace(b, out_dir=str(tmp_path / "b2")))
+  ra.run()
+  rb.run()
+  for together, alone in ((ta, ra), (tb, rb)):
+    for x, y in zip(_params(together), _params(alone), strict=True):
+      assert torch.equal(x, y)
+    assert [r["return"] for r in together.rows] == [r["return"] for r in alone.rows]

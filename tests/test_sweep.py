@@ -468,3 +468,26 @@ def test_ray_backend_survives_a_killed_worker(reference, spec_file, tmp_path):
   _assert_tables_equal(sweep.read_results(out), ref_table)
   with sqlite3.connect(out / sweep.LEDGER_NAME) as conn:
     assert conn.execute("SELECT SUM(attempts) FROM populations").fetchone()[0] == 3
+
+
+def test_corun_with_stop_after_resumes_to_the_reference_results(reference, spec_file, tmp_path):
+  """Both populations co-run in one worker (`--corun 2`), the call stops at `--stop-after` with
+  checkpoints (exit 3, no failure counted), and reruns resume: the results equal the reference's."""
+  ref_out, ref_table = reference
+  out, log_path = tmp_path / "sweep", tmp_path / "log.txt"
+  codes = []
+  for _ in range(12):
+    codes.append(_run(_cmd(spec_file, out, "--corun", "2", "--stop-after", "12"), log_path))
+    if codes[-1] != 3:
+      break
+  assert codes[-1] == 0 and 3 in codes, (codes, _log_tail(log_path))
+  events = _assert_completed_once(out)
+  led = _ledger(out)
+  try:
+    assert all(p["failures"] == 0 for p in led.populations())
+    workers = {p["worker"] for p in led.populations()}
+  finally:
+    led.close()
+  assert len(workers) == 1, workers  # one slot ran both populations
+  assert any(e["kind"] == "requeued" and "deadline" in (e["detail"] or "") for e in events)
+  _assert_tables_equal(sweep.read_results(out), ref_table)

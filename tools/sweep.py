@@ -27,7 +27,8 @@ The spec is TOML: the grid keys at the top level, loop settings (TrainConfig fie
 Out dir: ledger.sqlite (the ledger), pops/<pop_id>/ (each population's loop run, checkpoints,
 worker log, attempts.jsonl), results/ (one Parquet file per population; the folder is the
 results dataset, `bitterwarp.trainer.results_schema.SCHEMA`). Exit code 0 when every run is done,
-1 when some failed for good, 2 for a spec error. See `bitterwarp.trainer.sweep` for the design.
+1 when some failed for good, 2 for a spec error, 3 when --stop-after stopped it with runs left.
+See `bitterwarp.trainer.sweep` for the design.
 """
 
 from __future__ import annotations
@@ -61,6 +62,12 @@ class Args:
   local Ray instance."""
   ray_num_cpus: int = 0
   """CPUs of the local Ray instance (0: all of the machine's)."""
+  corun: int = 1
+  """Populations one local worker runs together on its GPU, each on its own CUDA stream (their
+  small kernels overlap); e.g. one per task of the grid. The Ray backend runs one per task."""
+  stop_after: float = 0.0
+  """Seconds after which running populations checkpoint and stop and no new ones start (0: no
+  limit); the call then exits with code 3 and rerunning it resumes. For time-boxed sessions."""
   max_retries: int = 2
   """Failed attempts (exception or dead worker) a population retries before it is marked failed."""
   threads: int = 1
@@ -132,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
       max_retries=args.max_retries,
       threads=args.threads,
       progress=args.progress,
+      corun=args.corun,
+      stop_after=args.stop_after,
     )
   except sweep.SpecError as exc:
     print(f"bitterwarp-sweep: error: {exc}", file=sys.stderr)
@@ -147,7 +156,9 @@ def main(argv: list[str] | None = None) -> int:
   for pop_id, err in summary.failed:
     first = (err or "").strip().splitlines()[:1]
     print(f"  failed: {pop_id}: {first[0] if first else ''}")
-  return 1 if summary.failed else 0
+  if summary.failed:
+    return 1
+  return 3 if r["pending"] + r["running"] else 0
 
 
 if __name__ == "__main__":

@@ -97,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
   print(
     f"done: {summary['env_steps']} env steps and {summary['updates']} updates per agent, P={trainer.P}, "
     f"{summary['wall_s']:.1f} s; training {summary['env_steps_per_s']:,.0f} env-steps/s and "
-    f"{summary['agent_updates_per_s']:,.0f} agent-updates/s (all agents, evaluation excluded); "
+    f"{summary['agent_updates_per_s']:,.0f} agent-updates/s (all agents, evaluation excluded), "
+    f"{summary['policy_iteration_ms']:.3f} ms per iteration after the random phase; "
     f"stopped agents: {summary['stopped'] or 'none'}; rows: {summary['parquet']}"
   )
   last = {}

@@ -52,7 +52,9 @@ own arrays would need saving too; the DMC tasks here keep none.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import logging
 import time
 from pathlib import Path
@@ -63,7 +65,7 @@ import warp as wp
 
 from bitterwarp import tasks
 from bitterwarp.kernels.world import World
-from bitterwarp.trainer import checkpoint, config, metrics
+from bitterwarp.trainer import checkpoint, config, graphs, metrics
 from bitterwarp.trainer import logging as runlog
 from bitterwarp.trainer.replay import Replay
 from bitterwarp.trainer.sac import Population
@@ -76,6 +78,8 @@ _BATCH_KEYS = ("obs", "action", "reward", "next_obs", "terminated")
 _CHECKPOINT_FORMAT = 1
 # Fields that may differ between a checkpoint and the run resuming it.
 _RESUME_FREE = (
+  "cuda_graphs",
+  "concurrent_groups",
   "out_dir",
   "name",
   "log_interval",
@@ -84,6 +88,37 @@ _RESUME_FREE = (
   "progress",
   "tensorboard",
 )
+
+
+@dataclasses.dataclass
+class _Side:
+  """One world set of the loop (training or validation) and its static buffers.
+
+  Attributes:
+    world: the worlds, P * W of them, agent-major.
+    replay: where their transitions go.
+    ep_ret: running episode return per world [P W].
+    W: worlds per agent.
+    counter: offset of the behaviour-noise counter (the env-step counter is added).
+    live: the trainer's live mask [P]; `mask` repeats it per world.
+  """
+
+  world: World
+  replay: Replay
+  ep_ret: torch.Tensor
+  W: int
+  counter: int
+  live_agents: torch.Tensor
+
+  def __post_init__(self):
+    n, a = self.world.nworld, self.world.spec.act_dim
+    dev = self.ep_ret.device
+    self.act = torch.zeros(n, a, device=dev)
+    self.prev_obs = torch.zeros(n, self.world.spec.obs_dim, device=dev)
+
+  @property
+  def live(self) -> torch.Tensor:
+    return self.live_agents.repeat_interleave(self.W)[:, None]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +180,10 @@ class TrainConfig:
   """Newest checkpoints kept in out_dir/checkpoints."""
   progress: bool = True
   """Show the tqdm progress line."""
+  cuda_graphs: bool = True
+  """On CUDA, replay the iteration's parts (acting, storing, each update) as CUDA graphs."""
+  concurrent_groups: bool = True
+  """On CUDA, run each config group's update and acting on its own stream (they overlap)."""
   tensorboard: bool = True
   """Write TensorBoard scalars to out_dir/tb."""
 
@@ -342,6 +381,7 @@ class Trainer:
       self.device,
       ep_len,
       sac_cfg.gamma,
+      cfg.cuda_graphs,
     )
     dev = self.device
     # Loop counters (host) and per-agent bookkeeping.
@@ -362,7 +402,16 @@ class Trainer:
     self.last_train_return = torch.full((P,), float("nan"), device=dev)
     self.train_episodes = torch.zeros(P, dtype=torch.int64, device=dev)
     self._live = torch.ones(P, dtype=torch.bool, device=dev)
+    self.stat_sums = [dict() for _ in self.groups]
     self._reset_stats()
+    # The iteration's static buffers: the env-step counter the behaviour noise is keyed by, and
+    # per world set the actions, the observations they were taken in, and the live mask.
+    self._iter_t = torch.zeros((), dtype=torch.int64, device=dev)
+    self._train = _Side(self.world, self.replay, self.ep_ret, E, 0, self._live)
+    self._val = _Side(self.val_world, self.val_replay, self.val_ep_ret, 1, _VAL_COUNTER, self._live)
+    self._streams = graphs.group_streams(dev, len(self.groups)) if cfg.concurrent_groups else None
+    self._g = self._build_graphs()
+    self.stream = None  # `use_own_stream`: set when running beside other trainers
     self.ckpt = checkpoint.CheckpointManager(self.out_dir / "checkpoints", keep=cfg.keep_checkpoints)
     self.resumed_from = None
     if resume:
@@ -383,7 +432,10 @@ class Trainer:
     return np.where(self.stopped, self.stopped_at, self.steps_done)
 
   def _reset_stats(self):
-    self.stat_sums = [dict() for _ in self.groups]
+    # In place: the update graph adds into these tensors.
+    for sums in self.stat_sums:
+      for v in sums.values():
+        v.zero_()
     self.stat_count = 0
     self._t_log = time.perf_counter()
     self._it_log = self.iteration
@@ -391,69 +443,105 @@ class Trainer:
 
   # -- one iteration -------------------------------------------------------------------------
 
-  def _policy_actions(self, obs: torch.Tensor, counter: int) -> torch.Tensor:
-    """Behaviour actions [P, W, A] for obs [P, W, O]."""
+  def _policy_actions(self, obs: torch.Tensor, counter) -> torch.Tensor:
+    """Behaviour actions [P, W, A] for obs [P, W, O]; counter: an int or a 0-d device tensor."""
     pop = self.population
-    return torch.cat(
-      [ln.act(st, obs[sl], counter) for ln, st, sl in zip(pop.learners, pop.states, self.groups, strict=True)]
-    )
+    fns = [
+      functools.partial(ln.act, st, obs[sl], counter)
+      for ln, st, sl in zip(pop.learners, pop.states, self.groups, strict=True)
+    ]
+    return torch.cat(graphs.fork(fns, self._streams))
 
-  def _act(self, world: World, W: int, counter: int, random_phase: bool) -> torch.Tensor:
+  def _act(self, side: _Side, random_phase: bool) -> None:
+    """Writes the behaviour actions of one world set into side.act, and keeps the obs they see."""
+    world, W = side.world, side.W
+    side.prev_obs.copy_(world.torch.obs)
     if random_phase:
-      act = world.random_actions().clone()
+      act = world.random_actions()
     else:
-      obs = world.torch.obs.view(self.P, W, self.obs_dim).to(self.device)
-      act = self._policy_actions(obs, counter).reshape(self.P * W, self.act_dim)
-    live = self._live.repeat_interleave(W)[:, None]
-    return torch.where(live, act.to(live.device), 0.0)
+      obs = world.torch.obs.view(self.P, W, self.obs_dim)
+      act = self._policy_actions(obs, side.counter + self._iter_t).reshape(self.P * W, self.act_dim)
+    side.act.copy_(torch.where(side.live, act, 0.0))
 
-  def _step(
-    self, world: World, replay: Replay, ep_ret: torch.Tensor, W: int, counter: int, random_phase: bool
-  ):
-    """Steps one world set and stores its transitions; returns (done [P W], finished returns)."""
-    obs = world.torch.obs.clone()
-    act = self._act(world, W, counter, random_phase)
-    world.step(act)
-    t = world.torch
-    done = t.done.clone()
+  def _store(self, side: _Side) -> torch.Tensor:
+    """Stores the step's transitions and episode returns; returns the finished returns [P W]."""
+    t = side.world.torch
+    done = t.done
     next_obs = torch.where(done[:, None], t.final_obs, t.obs)
-    replay.add(obs, act, t.reward, next_obs, t.terminated, t.truncated)
-    ep_ret += t.reward
-    finished = torch.where(done, ep_ret, 0.0)
-    ep_ret.masked_fill_(done, 0.0)
-    return done, finished
+    side.replay.add(side.prev_obs, side.act, t.reward, next_obs, t.terminated, t.truncated)
+    side.ep_ret.add_(t.reward)
+    finished = torch.where(done, side.ep_ret, 0.0)
+    side.ep_ret.masked_fill_(done, 0.0)
+    return finished
 
-  def _iteration(self) -> None:
-    cfg, P, E, i = self.cfg, self.P, self.E, self.iteration
-    random_phase = i * E < cfg.random_steps
-    done, finished = self._step(self.world, self.replay, self.ep_ret, E, i, random_phase)
-    n_done = done.view(P, E).sum(dim=1)
+  def _store_train(self, random_phase: bool) -> None:
+    """`_store` of the training worlds, then the per-agent episode bookkeeping and TOP's bandit."""
+    P, E = self.P, self.E
+    finished = self._store(self._train)
+    n_done = self.world.torch.done.view(P, E).sum(dim=1)
     ended = n_done > 0
     mean_ret = finished.view(P, E).sum(dim=1) / n_done.clamp(min=1)
-    self.last_train_return = torch.where(ended, mean_ret, self.last_train_return)
-    self.train_episodes += n_done
+    self.last_train_return.copy_(torch.where(ended, mean_ret, self.last_train_return))
+    self.train_episodes.add_(n_done)
     if not random_phase:
       pop = self.population
       for ln, st, sl in zip(pop.learners, pop.states, self.groups, strict=True):
         ln.observe_returns(st, mean_ret[sl], ended[sl])
+
+  def _update_once(self) -> list[dict[str, torch.Tensor]]:
+    """One replay sample and one update of every group; adds the stats into the running sums."""
+    batch = self.replay.sample(self.cfg.batch_size)
+    batches = [{k: batch[k][sl] for k in _BATCH_KEYS} for sl in self.groups]
+    stats = self.population.update(batches, self._streams)
+    for g, st in enumerate(stats):
+      sums = self.stat_sums[g]
+      for k, v in st.items():
+        if k not in sums:  # first update: the sums get their (static) tensors
+          sums[k] = torch.zeros_like(v)
+        sums[k].add_(v)
+    return batches
+
+  def _iteration(self) -> None:
+    """One iteration (see the module docstring); on CUDA each hot part replays a CUDA graph."""
+    cfg, E, i = self.cfg, self.E, self.iteration
+    random_phase = i * E < cfg.random_steps
+    phase = "random" if random_phase else "policy"
+    g = self._g
+    g[f"act_train_{phase}"]()
+    self.world.step(self._train.act)
+    g[f"store_train_{phase}"]()
     if i % cfg.val_every == 0:
-      self._step(self.val_world, self.val_replay, self.val_ep_ret, 1, _VAL_COUNTER + i, random_phase)
+      g[f"act_val_{phase}"]()
+      self.val_world.step(self._val.act)
+      g["store_val"]()
     if not random_phase:
       self._updates(E * cfg.replay_ratio)
+    self._iter_t.add_(1)
     self.iteration += 1
 
   def _updates(self, n: int) -> None:
-    pop, B = self.population, self.cfg.batch_size
+    pop = self.population
     for _ in range(n):
-      batch = self.replay.sample(B)
-      batches = [{k: batch[k][sl] for k in _BATCH_KEYS} for sl in self.groups]
-      stats = pop.update(batches)
+      batches = self._g["update"]()
       self.n_updates += 1
       pop.after_update(self.n_updates, batches)
-      for sums, st in zip(self.stat_sums, stats, strict=True):
-        for k, v in st.items():
-          sums[k] = v.detach().clone() if k not in sums else sums[k] + v
       self.stat_count += 1
+
+  def _build_graphs(self) -> dict[str, graphs.Graphed]:
+    """The iteration's parts, each a `graphs.Graphed` (CUDA graphs on CUDA, plain calls on CPU)."""
+    dev, on = self.device, self.cfg.cuda_graphs
+    g = {}
+    for phase, rnd in (("random", True), ("policy", False)):
+      # Random actions are a Warp kernel launch, which stays outside torch's graphs.
+      for name, side in (("train", self._train), ("val", self._val)):
+        fn = functools.partial(self._act, side, rnd)
+        g[f"act_{name}_{phase}"] = graphs.Graphed(fn, dev, enabled=on and not rnd, name=f"act_{name}")
+      fn = functools.partial(self._store_train, rnd)
+      g[f"store_train_{phase}"] = graphs.Graphed(fn, dev, enabled=on, name=f"store_train_{phase}")
+    store_val = functools.partial(self._store, self._val)
+    g["store_val"] = graphs.Graphed(store_val, dev, enabled=on, name="store_val")
+    g["update"] = graphs.Graphed(self._update_once, dev, enabled=on, name="update")
+    return g
 
   # -- health --------------------------------------------------------------------------------
 
@@ -498,7 +586,9 @@ class Trainer:
     t0 = time.perf_counter()
     self.check_health()
     live = self._live.clone()
-    ev = self.evaluator.run(pop, self.groups, self.eval_index, live, seed=cfg.env_seed + 2 + self.eval_index)
+    ev = self.evaluator.run(
+      pop, self.groups, self.eval_index, live, seed=cfg.env_seed + 2 + self.eval_index, streams=self._streams
+    )
     counter = metrics.METRIC_COUNTER + self.eval_index
     train = self.replay.sample(cfg.metric_batch, counter=counter)
     val = self.val_replay.sample(cfg.metric_batch, counter=counter)
@@ -603,7 +693,14 @@ class Trainer:
     self._live.copy_(torch.from_numpy(~self.stopped))
     for g, st in enumerate(self.population.states):
       _import(st, _to(sd["population"][g], self.device), f"population[{g}]")
-    self.stat_sums = [{k: v.to(self.device) for k, v in s.items()} for s in sd["stats"]]
+    for live, saved in zip(self.stat_sums, sd["stats"], strict=True):
+      for v in live.values():
+        v.zero_()
+      for k, v in saved.items():
+        if k in live:
+          live[k].copy_(v)
+        else:
+          live[k] = v.to(self.device).clone()
     self.stat_count = c["stat_count"]
     self.replay.load_state_dict(_to(sd["replay"], self.device))
     self.val_replay.load_state_dict(_to(sd["val_replay"], self.device))
@@ -613,6 +710,7 @@ class Trainer:
     for k in ("ep_ret", "val_ep_ret", "last_train_return", "train_episodes"):
       getattr(self, k).copy_(e[k])
     self.rows = [dict(r) for r in sd["rows"]]
+    self._iter_t.fill_(self.iteration)
     torch.set_rng_state(sd["torch_rng"])
     self._t_log, self._it_log, self._upd_log = time.perf_counter(), self.iteration, self.n_updates
 
@@ -676,12 +774,40 @@ class Trainer:
     logger.scalars(vals, self.steps_done)
     logger.flush()
 
-  def run(self, until: int | None = None) -> dict:
-    """Trains to `total_steps` env steps per agent (or stops after `until`, writing a checkpoint).
+  def run(self, until: int | None = None, deadline: float | None = None) -> dict:
+    """Trains to `total_steps` env steps per agent, or stops early, writing a checkpoint: after
+    `until` env steps, or at the first iteration past `deadline` (wall clock, `time.time()`).
 
     Returns a summary: env steps, updates, wall time, measured rates, stopped agents, the Parquet
     path and the rows logged so far.
     """
+    steps = self.steps(until, deadline)
+    while True:
+      try:
+        next(steps)
+      except StopIteration as done:
+        return done.value
+
+  # -- running several trainers together -------------------------------------------------------
+
+  def use_own_stream(self) -> None:
+    """On CUDA, puts all of this trainer's later work (torch and Warp) on a stream of its own."""
+    if torch.device(self.device).type == "cuda" and self.stream is None:
+      torch.cuda.synchronize(self.device)  # whatever construction queued on the default streams
+      self.stream = torch.cuda.Stream(device=self.device)
+      self._wp_stream = wp.stream_from_torch(self.stream)
+
+  def on_stream(self) -> contextlib.AbstractContextManager:
+    """Context of the trainer's own stream (`use_own_stream`); a no-op without one."""
+    if self.stream is None:
+      return contextlib.nullcontext()
+    stack = contextlib.ExitStack()
+    stack.enter_context(torch.cuda.stream(self.stream))
+    stack.enter_context(wp.ScopedStream(self._wp_stream, sync_enter=False))
+    return stack
+
+  def steps(self, until: int | None = None, deadline: float | None = None):
+    """`run` as a generator: yields after every iteration; returns `run`'s summary."""
     cfg = self.cfg
     logger = runlog.RunLogger(
       self.out_dir, cfg.tensorboard, purge_step=self.steps_done if self.resumed_from else None
@@ -702,12 +828,17 @@ class Trainer:
       for d in cfg.departures():
         log.info("departure from the study: %s", d)
     t0, it0, up0 = time.perf_counter(), self.iteration, self.n_updates
-    train_time = 0.0
+    train_time = policy_time = 0.0
+    policy_iters = 0
     try:
       while self.steps_done < cfg.total_steps:
         ti = time.perf_counter()
+        policy = self.steps_done >= cfg.random_steps
         self._iteration()
-        train_time += time.perf_counter() - ti
+        dt = time.perf_counter() - ti
+        train_time += dt
+        if policy:
+          policy_time, policy_iters = policy_time + dt, policy_iters + 1
         step = self.steps_done
         if bar is not None:
           bar.update(self.E)
@@ -721,13 +852,14 @@ class Trainer:
           self._log_eval(logger, rows)
           while self.next_eval <= step:
             self.next_eval += cfg.eval_interval
-        stop = until is not None and step >= until
+        stop = (until is not None and step >= until) or (deadline is not None and time.time() >= deadline)
         if step >= self.next_checkpoint or final or stop:
           self.save_checkpoint()
           while self.next_checkpoint <= step:
             self.next_checkpoint += cfg.checkpoint_interval
         if stop:
           break
+        yield step
     finally:
       if bar is not None:
         bar.close()
@@ -741,10 +873,50 @@ class Trainer:
       "train_s": train_time,
       "env_steps_per_s": iters * self.P * self.E / max(train_time, 1e-9),
       "agent_updates_per_s": upds * self.P / max(train_time, 1e-9),
+      # Host time per iteration after the random phase (the device runs ahead of the host up to
+      # the next sync, so over many iterations this is the device's pace too).
+      "policy_iteration_ms": 1e3 * policy_time / policy_iters if policy_iters else float("nan"),
       "stopped": [self.agent_list[p] for p in np.flatnonzero(self.stopped)],
       "parquet": str(logger.parquet_path),
       "rows": list(self.rows),
     }
+
+
+def run_together(trainers, until: int | None = None, deadline: float | None = None) -> list:
+  """Runs several trainers to the end, one iteration of each in turn, each on its own CUDA stream.
+
+  Their kernels overlap on the GPU: one population of small networks and a few hundred worlds
+  leaves most of the chip idle, so co-running populations (other tasks, other RRs) costs little
+  more time than one. Every trainer computes exactly what its own `run` would (on the CPU the
+  interleaving changes nothing at all). A trainer that raises is dropped and the others go on.
+
+  Returns:
+    Per trainer, `run`'s summary, or the exception it raised.
+  """
+  for t in trainers:
+    t.use_own_stream()
+  with contextlib.ExitStack() as stack:
+    gens = []
+    for t in trainers:
+      with t.on_stream():
+        gens.append(t.steps(until, deadline))
+    for g in gens:
+      stack.callback(g.close)  # a trainer left behind by an error elsewhere closes its logs
+    out: list = [None] * len(trainers)
+    active = list(range(len(trainers)))
+    while active:
+      for k in list(active):
+        with trainers[k].on_stream():
+          try:
+            next(gens[k])
+          except StopIteration as done:
+            out[k] = done.value
+            active.remove(k)
+          except Exception as exc:  # noqa: BLE001 (reported to the caller, per trainer)
+            log.exception("trainer %d (%s) failed", k, trainers[k].cfg.task)
+            out[k] = exc
+            active.remove(k)
+  return out
 
 
 def _norm(v):
@@ -767,4 +939,12 @@ def train(cfg: TrainConfig, resume: bool = True) -> dict:
   return Trainer(cfg, resume=resume).run()
 
 
-__all__ = ["TrainConfig", "Trainer", "load_world_state_dict", "resolve_device", "train", "world_state_dict"]
+__all__ = [
+  "TrainConfig",
+  "Trainer",
+  "load_world_state_dict",
+  "resolve_device",
+  "run_together",
+  "train",
+  "world_state_dict",
+]

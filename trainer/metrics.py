@@ -51,7 +51,7 @@ import torch
 from bitterwarp.kernels import metrics as km
 from bitterwarp.kernels.world import World
 from bitterwarp.tasks.metaworld import MetaWorldTask
-from bitterwarp.trainer import prng, targets
+from bitterwarp.trainer import graphs, prng, targets
 from bitterwarp.trainer.config import DORMANT_TAU
 
 # Counter ranges of the metric draws (the loop's own draws use counters < 2^40).
@@ -168,12 +168,15 @@ class Evaluator:
     gamma: discount of the Monte-Carlo returns.
   """
 
-  def __init__(self, task, agent_seeds, n_episodes, n_states, n_rollouts, device, episode_len, gamma):
+  def __init__(
+    self, task, agent_seeds, n_episodes, n_states, n_rollouts, device, episode_len, gamma, cuda_graphs=True
+  ):
     if not 0 <= n_states <= n_episodes:
       raise ValueError(f"need 0 <= overestimation states ({n_states}) <= eval episodes ({n_episodes})")
     npop = len(agent_seeds)
     self.P, self.n, self.K, self.R, self.gamma = npop, n_episodes, n_states, n_rollouts, gamma
     self.suite = task_suite(task)
+    self.cuda_graphs = cuda_graphs
     # Evaluation episodes keyed by (agent seed, episode): independent of the agent's position.
     keys = [s * n_episodes + k for s in agent_seeds for k in range(n_episodes)]
     self.world = World(task, npop * n_episodes, device=device, seed=0, episode_len=episode_len, rng_keys=keys)
@@ -185,26 +188,97 @@ class Evaluator:
       self.rollout = World(task, npop * self.K * n_rollouts, device=device, seed=0, episode_len=episode_len)
     # t_k: distinct control steps in the first half of the episode.
     self.times = [k * (self.T // 2) // max(self.K, 1) for k in range(self.K)]
+    self._bound = None  # (population, groups, streams) the static buffers and graphs were made for
 
-  def _actions(self, population, groups, obs, fn) -> torch.Tensor:
+  def _actions(self, population, groups, obs, fn, streams=None) -> torch.Tensor:
     """fn(learner, state, obs_g) -> [P_g, W, A] for each group; obs [P, W, O] -> [P, W, A]."""
-    out = []
-    for ln, st, sl in zip(population.learners, population.states, groups, strict=True):
-      out.append(fn(ln, st, obs[sl]))
-    return torch.cat(out, dim=0)
+    fns = [
+      (lambda ln=ln, st=st, o=obs[sl]: fn(ln, st, o))
+      for ln, st, sl in zip(population.learners, population.states, groups, strict=True)
+    ]
+    return torch.cat(graphs.fork(fns, streams), dim=0)
+
+  def _bind(self, population, groups, streams, dev) -> None:
+    """Static buffers and the per-step `graphs.Graphed` parts, made once for this population."""
+    key = (id(population), tuple((g.start, g.stop) for g in groups))
+    if self._bound is not None:
+      if self._bound != key:
+        raise ValueError("an Evaluator serves one population and grouping")
+      return
+    self._bound = key
+    w, P, n = self.world, self.P, self.n
+    f64, on = {"dtype": torch.float64, "device": dev}, self.cuda_graphs
+    self._ret = torch.zeros(P * n, **f64)
+    self._alive = torch.ones(P * n, dtype=torch.bool, device=dev)
+    self._succeeded = torch.zeros(P * n, dtype=torch.bool, device=dev)
+    self._live_w = torch.ones(P * n, 1, dtype=torch.bool, device=dev)
+    self._act = torch.zeros(P * n, w.spec.act_dim, device=dev)
+
+    def eval_act():
+      obs = w.torch.obs.view(P, n, w.spec.obs_dim)
+      act = self._actions(population, groups, obs, lambda ln, st, o: ln.act_deterministic(st, o), streams)
+      self._act.copy_(torch.where(self._live_w, act.reshape(P * n, -1), 0.0))
+
+    def eval_acc():
+      self._ret.add_(w.torch.reward.to(torch.float64) * self._alive)
+      self._succeeded.logical_or_((w.torch.success > 0) & self._alive)  # the step's flag, before reset
+      self._alive.logical_and_(~w.torch.done)
+
+    self._g_eval_act = graphs.Graphed(eval_act, dev, enabled=on, name="eval_act")
+    self._g_eval_acc = graphs.Graphed(eval_acc, dev, enabled=on, name="eval_acc")
+    if self.rollout is None:
+      return
+    rw, K, R = self.rollout, self.K, self.R
+    nw, act_dim, obs_dim = P * K * R, rw.spec.act_dim, rw.spec.obs_dim
+    self._soft = torch.zeros(nw, **f64)
+    self._plain = torch.zeros(nw, **f64)
+    self._r_alive = torch.ones(nw, dtype=torch.bool, device=dev)
+    self._r_live = torch.ones(nw, 1, dtype=torch.bool, device=dev)
+    self._r_act = torch.zeros(nw, act_dim, device=dev)
+    self._alpha = torch.zeros(nw, **f64)
+    self._disc = torch.ones((), **f64)
+    self._ctr = torch.zeros((), dtype=torch.int64, device=dev)
+
+    def roll_policy():
+      obs = rw.torch.obs.view(P, K * R, obs_dim)
+      fns = [
+        (
+          lambda ln=ln, st=st, o=obs[sl]: ln._policy(
+            st.actor, o, prng.normal(st.seeds, prng.Stream.ACT, self._ctr, (K * R, act_dim))
+          )
+        )
+        for ln, st, sl in zip(population.learners, population.states, groups, strict=True)
+      ]
+      pairs = graphs.fork(fns, streams)
+      act = torch.cat([a for a, _ in pairs]).reshape(nw, act_dim)
+      logp = torch.cat([lp for _, lp in pairs]).reshape(nw).to(torch.float64)
+      self._soft.sub_(torch.where(self._r_alive, self._alpha * self._disc * logp, 0.0))
+      self._r_act.copy_(torch.where(self._r_live, act, 0.0))
+
+    def roll_acc():
+      r = rw.torch.reward.to(torch.float64)
+      self._soft.add_(torch.where(self._r_alive, self._disc * r, 0.0))
+      self._plain.add_(torch.where(self._r_alive, self._disc * r, 0.0))
+      self._r_alive.logical_and_(~rw.torch.done)
+      self._disc.mul_(self.gamma)
+      self._ctr.add_(1)
+
+    self._g_roll_policy = graphs.Graphed(roll_policy, dev, enabled=on, name="rollout_policy")
+    self._g_roll_acc = graphs.Graphed(roll_acc, dev, enabled=on, name="rollout_acc")
 
   @torch.no_grad()
   def run(
-    self, population, groups, eval_index: int, live: torch.Tensor, seed: int
+    self, population, groups, eval_index: int, live: torch.Tensor, seed: int, streams=None
   ) -> dict[str, torch.Tensor]:
     """Evaluates every agent; agents with live[p] false act with zeros (their metrics are junk).
 
     Args:
-      population: the `Population`.
+      population: the `Population` (always the same one: buffers and graphs are made for it).
       groups: the slice of agents of each group, in order.
       eval_index: the evaluation point's index (keys the stochastic rollouts' noise).
       live: [P] bool.
       seed: the evaluation worlds' seed for this point.
+      streams: one CUDA stream per group (`graphs.group_streams`), or None.
 
     Returns:
       name -> [P] float32 on the learner device: return, return_std, success (NaN unless
@@ -212,27 +286,23 @@ class Evaluator:
       mc_return.
     """
     w, P, n, T = self.world, self.P, self.n, self.T
+    self._bind(population, groups, streams, live.device)
     w.reset(seed=seed)
-    obs_dim = w.spec.obs_dim
-    ret = torch.zeros(P * n, dtype=torch.float64, device=w.torch.obs.device)
-    alive = torch.ones(P * n, dtype=torch.bool, device=ret.device)
-    succeeded = torch.zeros(P * n, dtype=torch.bool, device=ret.device)
-    live_w = live.to(ret.device).repeat_interleave(n)[:, None]
+    self._ret.zero_()
+    self._alive.fill_(True)
+    self._succeeded.fill_(False)
+    self._live_w.copy_(live.repeat_interleave(n)[:, None])
     snaps = {}
     for t in range(T):
       if t in self.times:
         snaps[t] = w.save()
-      obs = w.torch.obs.view(P, n, obs_dim).to(live.device)
-      act = self._actions(population, groups, obs, lambda ln, st, o: ln.act_deterministic(st, o))
-      act = torch.where(live_w, act.reshape(P * n, -1).to(ret.device), 0.0)
-      w.step(act)
-      ret += w.torch.reward.to(torch.float64) * alive
-      succeeded |= (w.torch.success > 0) & alive  # the step's flag, before the auto-reset
-      alive &= ~w.torch.done
-    ret = ret.view(P, n)
+      self._g_eval_act()
+      w.step(self._act)
+      self._g_eval_acc()
+    ret = self._ret.view(P, n)
     out = {"return": ret.mean(dim=1), "return_std": ret.std(dim=1, correction=0)}
     if self.suite == "metaworld":
-      out["success"] = succeeded.view(P, n).to(torch.float64).mean(dim=1)
+      out["success"] = self._succeeded.view(P, n).to(torch.float64).mean(dim=1)
     else:
       out["success"] = torch.full((P,), float("nan"), dtype=torch.float64, device=ret.device)
     if self.rollout is not None:
@@ -260,37 +330,23 @@ class Evaluator:
       alphas.append(torch.exp(st.log_alpha))
     a0 = torch.cat(first)  # [P, K, A]
     q_sa = torch.cat(q_sa).to(torch.float64)
-    alpha = torch.cat(alphas).to(torch.float64).repeat_interleave(K * R)  # [P K R]
-    wdev = rw.torch.obs.device
-    soft = torch.zeros(nw, dtype=torch.float64, device=dev)
-    plain = torch.zeros(nw, dtype=torch.float64, device=dev)
-    alive = torch.ones(nw, dtype=torch.bool, device=dev)
-    live_w = live.repeat_interleave(K * R)[:, None]
-    disc = 1.0
+    self._alpha.copy_(torch.cat(alphas).to(torch.float64).repeat_interleave(K * R))  # [P K R]
+    self._soft.zero_()
+    self._plain.zero_()
+    self._r_alive.fill_(True)
+    self._r_live.copy_(live.repeat_interleave(K * R)[:, None])
+    self._disc.fill_(1.0)
+    self._ctr.fill_(counter0)
     for tau in range(T - min(self.times)):
       if tau == 0:
         act = a0[:, :, None, :].expand(P, K, R, act_dim).reshape(nw, act_dim)
+        self._r_act.copy_(torch.where(self._r_live, act, 0.0))
       else:
-        obs = rw.torch.obs.view(P, K * R, obs_dim).to(dev)
-
-        def policy(ln, st, o, c=counter0 + tau):
-          return ln._policy(st.actor, o, prng.normal(st.seeds, prng.Stream.ACT, c, (K * R, act_dim)))
-
-        pairs = [
-          policy(ln, st, obs[sl])
-          for ln, st, sl in zip(population.learners, population.states, groups, strict=True)
-        ]
-        act = torch.cat([a for a, _ in pairs]).reshape(nw, act_dim)
-        logp = torch.cat([lp for _, lp in pairs]).reshape(nw).to(torch.float64)
-        soft -= torch.where(alive, alpha * disc * logp, 0.0)
-      rw.step(torch.where(live_w, act, 0.0).to(wdev))
-      r = rw.torch.reward.to(device=dev, dtype=torch.float64)
-      soft += torch.where(alive, disc * r, 0.0)
-      plain += torch.where(alive, disc * r, 0.0)
-      alive &= ~rw.torch.done.to(dev)
-      disc *= self.gamma
-    mc_soft = soft.view(P, K, R).mean(dim=2)
-    mc_plain = plain.view(P, K, R).mean(dim=2)
+        self._g_roll_policy()
+      rw.step(self._r_act)
+      self._g_roll_acc()
+    mc_soft = self._soft.view(P, K, R).mean(dim=2)
+    mc_plain = self._plain.view(P, K, R).mean(dim=2)
     return {
       "overestimation": (q_sa - mc_soft).mean(dim=1),
       "overestimation_plain": (q_sa - mc_plain).mean(dim=1),

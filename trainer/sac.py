@@ -33,13 +33,14 @@ terminated = 0).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
 
-from bitterwarp.trainer import plasticity, prng, targets
+from bitterwarp.trainer import graphs, plasticity, prng, targets
 from bitterwarp.trainer.config import AgentConfig, parse
 from bitterwarp.trainer.nets import MLPSpec, StackedMLP, expand_members
 from bitterwarp.trainer.optim import Adam, AdamState, GradStep, SamStep, per_member
@@ -363,9 +364,16 @@ class Population:
       self.learners.append(learner)
       self.states.append(learner.init_state(seeds))
 
-  def update(self, batches: Sequence[dict[str, torch.Tensor]]) -> list[dict[str, torch.Tensor]]:
-    """One update of every group; batches[g] holds group g's [P_g, B, ...] tensors."""
-    return [ln.update(st, b)[1] for ln, st, b in zip(self.learners, self.states, batches, strict=True)]
+  def update(self, batches: Sequence[dict[str, torch.Tensor]], streams=None) -> list[dict[str, torch.Tensor]]:
+    """One update of every group; batches[g] holds group g's [P_g, B, ...] tensors.
+
+    With `streams` (`graphs.group_streams`), each group's update runs on its own CUDA stream.
+    """
+    fns = [
+      functools.partial(lambda ln, st, b: ln.update(st, b)[1], ln, st, b)
+      for ln, st, b in zip(self.learners, self.states, batches, strict=True)
+    ]
+    return graphs.fork(fns, streams)
 
   def after_update(self, n_updates: int, batches) -> list[dict[str, torch.Tensor]]:
     """Runs the schedules due after update number n_updates (resets, ReDo)."""

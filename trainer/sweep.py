@@ -86,6 +86,7 @@ LOCK_NAME = "sweep.lock"
 RESULTS_DIR = "results"
 POPS_DIR = "pops"
 EXIT_BUSY = 75  # a worker found its population locked by another live process
+EXIT_STOPPED = 76  # a worker stopped at the sweep's deadline, after a checkpoint
 
 # TrainConfig fields the grid sets per population, and those the sweep owns.
 _GRID_FIELDS = ("task", "configs", "seeds", "replay_ratio", "total_steps", "eval_interval")
@@ -855,20 +856,16 @@ class _CorruptLog(logging.Handler):
       self.messages.append(record.getMessage())
 
 
-def run_population(task: dict, directory: str | os.PathLike, threads: int = 1) -> tuple[bytes, dict]:
-  """Trains (or resumes) one population to the end; returns its results as Parquet bytes and info.
+def _open_population(task: dict, directory: Path, threads: int):
+  """Locks a population's directory and builds its trainer (resuming its newest valid checkpoint).
 
-  Args:
-    task: {"pop_id", "train_config"} as the ledger stores them.
-    directory: the population's directory (the loop runs in its run/ subfolder).
-    threads: torch CPU threads (0 keeps torch's default).
+  Returns (lock, trainer, attempt record). Raises `PopulationBusy` if another live process holds it.
   """
   import torch
 
   from bitterwarp.trainer import checkpoint
   from bitterwarp.trainer.loop import Trainer
 
-  directory = Path(directory)
   directory.mkdir(parents=True, exist_ok=True)
   try:
     lock = _DirLock(directory / "worker.lock")
@@ -889,32 +886,97 @@ def run_population(task: dict, directory: str | os.PathLike, threads: int = 1) -
       trainer = Trainer(cfg)
     finally:
       ck_log.removeHandler(handler)
-    attempt = {
-      "pid": os.getpid(),
-      "host": socket.gethostname(),
-      "time": time.time(),
-      "resumed_from": trainer.resumed_from,
-      "stale_temporaries": stale,
-      "corrupt_skipped": handler.messages,
-    }
-    _append_line(directory / "attempts.jsonl", attempt)
-    summary = trainer.run()
-    table = result_table(summary["rows"], task["pop_id"])
-    stopped = {}
-    for p in range(trainer.P):
-      if trainer.stopped[p]:
-        c, s = trainer.agent_list[p]
-        run = Run(cfg.task, c, cfg.replay_ratio, s)
-        stopped[run.run_id] = f"agent stopped at env step {trainer.stopped_at[p]}: {trainer.stop_reasons[p]}"
-    info = {
-      "attempt": attempt,
-      "wall_s": summary["wall_s"],
-      "env_steps_per_s": summary["env_steps_per_s"],
-      "stopped": stopped,
-    }
-    return _table_bytes(table), info
+  except BaseException:
+    lock.release()
+    raise
+  attempt = {
+    "pid": os.getpid(),
+    "host": socket.gethostname(),
+    "time": time.time(),
+    "resumed_from": trainer.resumed_from,
+    "stale_temporaries": stale,
+    "corrupt_skipped": handler.messages,
+  }
+  _append_line(directory / "attempts.jsonl", attempt)
+  return lock, trainer, attempt
+
+
+def _population_result(task: dict, trainer, summary: dict, attempt: dict) -> tuple[bytes, dict]:
+  """The finished population's results as Parquet bytes, and its info record."""
+  cfg = trainer.cfg
+  table = result_table(summary["rows"], task["pop_id"])
+  stopped = {}
+  for p in range(trainer.P):
+    if trainer.stopped[p]:
+      c, s = trainer.agent_list[p]
+      run = Run(cfg.task, c, cfg.replay_ratio, s)
+      stopped[run.run_id] = f"agent stopped at env step {trainer.stopped_at[p]}: {trainer.stop_reasons[p]}"
+  info = {
+    "attempt": attempt,
+    "wall_s": summary["wall_s"],
+    "env_steps_per_s": summary["env_steps_per_s"],
+    "stopped": stopped,
+  }
+  return _table_bytes(table), info
+
+
+class StoppedAtDeadline(RuntimeError):
+  """The sweep's deadline (`task["stop_at"]`) came first; the population checkpointed and stopped."""
+
+
+def run_population(task: dict, directory: str | os.PathLike, threads: int = 1) -> tuple[bytes, dict]:
+  """Trains (or resumes) one population to the end; returns its results as Parquet bytes and info.
+
+  Args:
+    task: {"pop_id", "train_config", optional "stop_at"} as the driver sends them; at the wall-clock
+      time `stop_at` (epoch seconds) the run checkpoints and raises `StoppedAtDeadline`.
+    directory: the population's directory (the loop runs in its run/ subfolder).
+    threads: torch CPU threads (0 keeps torch's default).
+  """
+  lock, trainer, attempt = _open_population(task, Path(directory), threads)
+  try:
+    summary = trainer.run(deadline=task.get("stop_at"))
+    if summary["env_steps"] < trainer.cfg.total_steps:
+      raise StoppedAtDeadline(f"stopped at env step {summary['env_steps']} (the sweep's deadline)")
+    return _population_result(task, trainer, summary, attempt)
   finally:
     lock.release()
+
+
+def run_populations(tasks_: Sequence[dict], directories: Sequence[Path], threads: int = 1) -> list:
+  """Several populations in one process, co-run with `loop.run_together` (one CUDA stream each).
+
+  Returns, per population, (Parquet bytes, info) or the exception that ended it
+  (`StoppedAtDeadline` included). Raises `PopulationBusy` (holding nothing) if any directory is held.
+  """
+  from bitterwarp.trainer.loop import run_together
+
+  opened = []
+  try:
+    for task, directory in zip(tasks_, directories, strict=True):
+      opened.append(_open_population(task, Path(directory), threads))
+  except BaseException:
+    for lock, _, _ in opened:
+      lock.release()
+    raise
+  try:
+    deadline = min((t["stop_at"] for t in tasks_ if t.get("stop_at")), default=None)
+    summaries = run_together([tr for _, tr, _ in opened], deadline=deadline)
+    out = []
+    for task, (_, trainer, attempt), summary in zip(tasks_, opened, summaries, strict=True):
+      if isinstance(summary, BaseException):
+        out.append(summary)
+      elif summary["env_steps"] < trainer.cfg.total_steps:
+        out.append(StoppedAtDeadline(f"stopped at env step {summary['env_steps']} (the sweep's deadline)"))
+      else:
+        try:
+          out.append(_population_result(task, trainer, summary, attempt))
+        except Exception as exc:  # noqa: BLE001 (per population)
+          out.append(exc)
+    return out
+  finally:
+    for lock, _, _ in opened:
+      lock.release()
 
 
 def _die_with_parent(parent: int) -> None:
@@ -927,28 +989,52 @@ def _die_with_parent(parent: int) -> None:
     os._exit(1)
 
 
-def worker_main(argv: Sequence[str]) -> int:
-  """`python -m bitterwarp.trainer.sweep worker POP_DIR THREADS PARENT_PID` (the local backend)."""
-  directory, threads, parent = Path(argv[0]), int(argv[1]), int(argv[2])
-  _die_with_parent(parent)
-  logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-  task = json.loads((directory / "task.json").read_text())
-  try:
-    data, info = run_population(task, directory, threads)
-  except PopulationBusy as exc:
-    print(exc, file=sys.stderr)
-    return EXIT_BUSY
-  except Exception as exc:
+def _write_outcome(directory: Path, outcome) -> int:
+  """Writes one population's outcome files; returns its exit code (0, EXIT_STOPPED or 3)."""
+  if isinstance(outcome, StoppedAtDeadline):
+    _write_atomic(directory / "stopped.json", json.dumps({"reason": str(outcome)}).encode())
+    return EXIT_STOPPED
+  if isinstance(outcome, BaseException):
+    tb = "".join(traceback.format_exception(outcome))
     _write_atomic(
       directory / "error.json",
-      json.dumps({"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}).encode(),
+      json.dumps({"error": f"{type(outcome).__name__}: {outcome}", "traceback": tb}).encode(),
     )
-    traceback.print_exc()
+    print(tb, file=sys.stderr)
     return 3
+  data, info = outcome
   _write_atomic(directory / "result.parquet", data)
   info["sha256"] = _sha256(data)
   _write_atomic(directory / "result.json", json.dumps(info, sort_keys=True).encode())
   return 0
+
+
+def worker_main(argv: Sequence[str]) -> int:
+  """`python -m bitterwarp.trainer.sweep worker POP_DIR [POP_DIR ...] THREADS PARENT_PID` (local backend).
+
+  Each POP_DIR holds a task.json; several are co-run in this process. Each gets result.* files,
+  stopped.json (the deadline came first) or error.json. Exit code: 0 when all finished, EXIT_BUSY
+  when a directory was held by another process (nothing ran), else the largest of the outcomes'.
+  """
+  directories, threads, parent = [Path(a) for a in argv[:-2]], int(argv[-2]), int(argv[-1])
+  _die_with_parent(parent)
+  logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+  tasks_ = [json.loads((d / "task.json").read_text()) for d in directories]
+  try:
+    if len(directories) == 1:
+      try:
+        outcomes = [run_population(tasks_[0], directories[0], threads)]
+      except PopulationBusy:
+        raise
+      except Exception as exc:  # noqa: BLE001 (written to error.json)
+        outcomes = [exc]
+    else:
+      outcomes = run_populations(tasks_, directories, threads)
+  except PopulationBusy as exc:
+    print(exc, file=sys.stderr)
+    return EXIT_BUSY
+  codes = [_write_outcome(d, o) for d, o in zip(directories, outcomes, strict=True)]
+  return max(codes)
 
 
 def _ray_task(task: dict, directory: str, threads: int) -> tuple[bytes, dict]:
@@ -983,6 +1069,7 @@ class Outcome:
   info: dict = dataclasses.field(default_factory=dict)
   error: str = ""
   busy: bool = False
+  stopped: bool = False  # the sweep's deadline came first: back to pending, no failure
 
 
 def _tail(path: Path, n: int = 3000) -> str:
@@ -997,10 +1084,10 @@ class LocalBackend:
 
   name = "local"
 
-  def __init__(self, device: str, workers: int = 0, threads: int = 1):
+  def __init__(self, device: str, workers: int = 0, threads: int = 1, corun: int = 1):
     import torch
 
-    self.threads = threads
+    self.threads, self.corun = threads, max(int(corun), 1)
     gpus = []
     if device != "cpu" and torch.cuda.is_available():
       visible = os.environ.get("CUDA_VISIBLE_DEVICES")
@@ -1015,46 +1102,51 @@ class LocalBackend:
       self.slots = [f"cuda:{g}" for g in gpus]
     else:
       self.slots = [f"cpu#{k}" for k in range(max(workers, 1))]
-    self.procs: dict[str, tuple[subprocess.Popen, str, Any]] = {}  # slot -> (proc, pop_id, log file)
+    # slot -> (proc, the pop_ids it co-runs, log file)
+    self.procs: dict[str, tuple[subprocess.Popen, list[str], Any]] = {}
 
   def free_slots(self) -> list[str]:
     return [s for s in self.slots if s not in self.procs]
 
-  def submit(self, slot: str, pop_id: str, task: dict, directory: Path) -> None:
-    directory.mkdir(parents=True, exist_ok=True)
-    for name in ("result.parquet", "result.json", "error.json"):
-      (directory / name).unlink(missing_ok=True)
-    _write_atomic(directory / "task.json", json.dumps(task, sort_keys=True).encode())
+  def submit(self, slot: str, bundle: Sequence[tuple[str, dict, Path]]) -> None:
+    """Starts one worker process for the (pop_id, task, directory) items of `bundle` (co-run)."""
+    for _, task, directory in bundle:
+      directory.mkdir(parents=True, exist_ok=True)
+      for name in ("result.parquet", "result.json", "error.json", "stopped.json"):
+        (directory / name).unlink(missing_ok=True)
+      _write_atomic(directory / "task.json", json.dumps(task, sort_keys=True).encode())
     env = dict(os.environ)
     if slot.startswith("cuda:"):
       env["CUDA_VISIBLE_DEVICES"] = slot.removeprefix("cuda:")
-    logf = open(directory / "worker.log", "ab")  # noqa: SIM115 (closed when the process is reaped)
-    cmd = [sys.executable, "-m", "bitterwarp.trainer.sweep", "worker", str(directory), str(self.threads)]
-    cmd.append(str(os.getpid()))
+    logf = open(bundle[0][2] / "worker.log", "ab")  # noqa: SIM115 (closed when the process is reaped)
+    cmd = [sys.executable, "-m", "bitterwarp.trainer.sweep", "worker", *(str(d) for _, _, d in bundle)]
+    cmd += [str(self.threads), str(os.getpid())]
     proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
-    self.procs[slot] = (proc, pop_id, logf)
+    self.procs[slot] = (proc, [pop_id for pop_id, _, _ in bundle], logf)
 
   def running(self) -> dict[str, str]:
-    return {pop_id: slot for slot, (_, pop_id, _) in self.procs.items()}
+    return {pop_id: slot for slot, (_, pop_ids, _) in self.procs.items() for pop_id in pop_ids}
 
   def poll(self, timeout: float, out: Path) -> list[Outcome]:
     deadline = time.monotonic() + timeout
     while True:
       done = []
-      for slot, (proc, pop_id, logf) in list(self.procs.items()):
+      for slot, (proc, pop_ids, logf) in list(self.procs.items()):
         rc = proc.poll()
         if rc is None:
           continue
         logf.close()
         del self.procs[slot]
-        done.append(self._outcome(pop_id, rc, pop_dir(out, pop_id)))
+        log_file = pop_dir(out, pop_ids[0]) / "worker.log"
+        done.extend(self._outcome(p, rc, pop_dir(out, p), log_file) for p in pop_ids)
       if done or time.monotonic() >= deadline:
         return done
       time.sleep(0.05)
 
   @staticmethod
-  def _outcome(pop_id: str, rc: int, directory: Path) -> Outcome:
-    if rc == 0:
+  def _outcome(pop_id: str, rc: int, directory: Path, log_file: Path | None = None) -> Outcome:
+    """One population's outcome from its files (a co-run worker writes one set per population)."""
+    if (directory / "result.json").is_file():
       try:
         info = json.loads((directory / "result.json").read_text())
         data = (directory / "result.parquet").read_bytes()
@@ -1065,11 +1157,13 @@ class LocalBackend:
       return Outcome(pop_id, True, data=data, info=info)
     if rc == EXIT_BUSY:
       return Outcome(pop_id, False, busy=True, error="population directory locked by another process")
+    if (directory / "stopped.json").is_file():
+      return Outcome(pop_id, False, stopped=True, error="stopped at the sweep's deadline (checkpointed)")
     try:
       err = json.loads((directory / "error.json").read_text())["error"]
     except (OSError, json.JSONDecodeError, KeyError):
       how = f"killed by signal {-rc}" if rc < 0 else f"exited with code {rc}"
-      err = f"worker {how}; log tail: {_tail(directory / 'worker.log', 1500)}"
+      err = f"worker {how}; log tail: {_tail(log_file or directory / 'worker.log', 1500)}"
     return Outcome(pop_id, False, error=err)
 
   def close(self) -> None:
@@ -1127,9 +1221,12 @@ class RayBackend:
       out.append(f"ray#{self._n}")
     return out
 
-  def submit(self, slot: str, pop_id: str, task: dict, directory: Path) -> None:
-    ref = self.remote.remote(task, str(directory), self.threads)
-    self.refs[ref] = (pop_id, slot)
+  corun = 1  # one population per Ray task
+
+  def submit(self, slot: str, bundle: Sequence[tuple[str, dict, Path]]) -> None:
+    for pop_id, task, directory in bundle:
+      ref = self.remote.remote(task, str(directory), self.threads)
+      self.refs[ref] = (pop_id, slot)
 
   def running(self) -> dict[str, str]:
     return {pop_id: slot for pop_id, slot in self.refs.values()}
@@ -1149,6 +1246,8 @@ class RayBackend:
         cause = exc.cause if getattr(exc, "cause", None) is not None else exc
         if isinstance(cause, PopulationBusy):
           outcomes.append(Outcome(pop_id, False, busy=True, error=str(cause)))
+        elif isinstance(cause, StoppedAtDeadline):
+          outcomes.append(Outcome(pop_id, False, stopped=True, error=str(cause)))
         else:
           outcomes.append(Outcome(pop_id, False, error=f"{type(cause).__name__}: {cause}"))
       except self.ray.exceptions.RayError as exc:  # worker or node died, task lost
@@ -1279,6 +1378,8 @@ def run_sweep(
   threads: int = 1,
   progress: bool = True,
   poll_s: float = 0.5,
+  corun: int = 1,
+  stop_after: float = 0.0,
 ) -> SweepSummary:
   """Runs (or resumes) the grid to completion; see the module docstring.
 
@@ -1293,6 +1394,10 @@ def run_sweep(
     threads: torch CPU threads per worker (0: torch's default).
     progress: show the progress bar.
     poll_s: driver poll interval.
+    corun: populations one local worker runs together on its device (`loop.run_together`, one
+      CUDA stream each); the Ray backend runs one per task.
+    stop_after: seconds (0: no limit) after which running populations checkpoint and stop, no new
+      ones start, and the call returns with them pending; rerunning resumes them.
 
   Raises:
     SpecError: an invalid spec, settings that clash with the ledger's, or another driver on `out`.
@@ -1323,7 +1428,7 @@ def run_sweep(
     led.recover(out)
     (out / RESULTS_DIR).mkdir(exist_ok=True)
     if backend == "local":
-      be = LocalBackend(spec.loop.device, workers, threads)
+      be = LocalBackend(spec.loop.device, workers, threads, corun)
     else:
       be = RayBackend(spec.loop.device, ray_address, ray_num_cpus, threads)
     want = {r.run_id for r in runs}
@@ -1342,14 +1447,23 @@ def run_sweep(
 
     bar = _Progress(progress, total, steps_done())
     busy_until: dict[str, float] = {}
+    stop_at = time.time() + stop_after if stop_after > 0 else None
     while True:
-      for slot in be.free_slots():
-        p = _next(led, mine, busy_until, set(be.running()))
-        if p is None:
+      for slot in be.free_slots() if stop_at is None or time.time() < stop_at else []:
+        bundle = []
+        while len(bundle) < be.corun:
+          p = _next(led, mine, busy_until, set(be.running()) | {b[0] for b in bundle})
+          if p is None:
+            break
+          task = {"pop_id": p["pop_id"], "train_config": json.loads(p["train_config"])}
+          if stop_at is not None:
+            task["stop_at"] = stop_at
+          bundle.append((p["pop_id"], task, pop_dir(out, p["pop_id"]).resolve()))
+        if not bundle:
           break
-        task = {"pop_id": p["pop_id"], "train_config": json.loads(p["train_config"])}
-        led.start(p["pop_id"], f"{socket.gethostname()}:{slot}")
-        be.submit(slot, p["pop_id"], task, pop_dir(out, p["pop_id"]).resolve())
+        for pop_id, _, _ in bundle:
+          led.start(pop_id, f"{socket.gethostname()}:{slot}")
+        be.submit(slot, bundle)
       for o in be.poll(poll_s, out):
         _finish(led, out, o, max_retries, busy_until, bar)
       for pop_id in be.running():
@@ -1357,7 +1471,7 @@ def run_sweep(
         if newest and newest[0] > led.population(pop_id)["last_step"]:
           led.checkpoint(pop_id, f"{POPS_DIR}/{pop_id}/run/checkpoints/{newest[1]}", newest[0])
       bar.update(steps_done(), _counts(led, want))
-      if not be.running() and _next(led, mine, {}, set()) is None:
+      if not be.running() and (_next(led, mine, {}, set()) is None or (stop_at and time.time() >= stop_at)):
         break
     failed = [(p["pop_id"], p["error"]) for p in led.populations("failed") if p["pop_id"] in mine]
     return SweepSummary(
@@ -1404,6 +1518,9 @@ def _finish(led: Ledger, out: Path, o: Outcome, max_retries: int, busy_until: di
       "resumed_from": o.info.get("attempt", {}).get("resumed_from"),
       "wall_s": o.info.get("wall_s"),
     })  # fmt: skip
+    return
+  if o.stopped:
+    led.requeue(o.pop_id, o.error)
     return
   if o.busy:
     led.requeue(o.pop_id, o.error)
