@@ -363,6 +363,18 @@ def test_reset_interval_units():
   assert not sac.Learner(config.parse("none+none+sam"), OD, A).schedule.due(200_000)
 
 
+def test_schedule_scale_shortens_reset_and_redo_intervals():
+  sac2 = config.SACConfig(replay_ratio=2)
+  res = config.scale_schedules(config.parse("none+none+res", sac2), 0.15)
+  assert sac.Learner(res, OD, A).schedule.interval_updates == 30_000 * 2  # env steps x RR
+  redo = config.scale_schedules(config.parse("none+none+redo", sac2), 0.15)
+  assert sac.Learner(redo, OD, A).schedule.interval_updates == 30_000
+  same = config.parse("cdq+ln+none")
+  assert config.scale_schedules(same, 1.0) is same
+  with pytest.raises(ValueError, match="> 0"):
+    config.scale_schedules(same, 0.0)
+
+
 def test_redo_touches_only_dormant_units():
   ln = sac.Learner(config.parse("none+ln+redo", SMALL), OD, A)
   st = ln.init_state([1, 2])

@@ -62,15 +62,21 @@ if [[ $1 == bench ]]; then
 fi
 
 if [[ $1 == study ]]; then
-  # A slice of the sweep: runs until STUDY_SECONDS, then stops with checkpoints; the ledger, the
-  # Parquet results and the newest checkpoints come back through $OUT (the machine may be gone
-  # before the next call).
-  spec=$2; out=${STUDY_DIR:-/tmp/study}
-  if [[ -d .device-carry/study && ! -d $out ]]; then cp -r .device-carry/study $out; fi
-  part study $(( DEADLINE - 60 )) python -m tools.sweep --spec $spec --out $out --device cuda | tail -20
-  python -m tools.sweep --spec $spec --out $out --status-only 2>&1 | tail -5
-  (cd $(dirname $out) && tar -cf - $(basename $out) | xz -T0 -3 > $OUT/study.tar.xz); ls -la $OUT
+  # A slice of the sweep, time-boxed with --stop-after: populations co-run (one CUDA stream each),
+  # checkpoint at the deadline and resume on the next call while the machine stays warm. The
+  # ledger, the results and every population's rows so far come back through $OUT, so a machine
+  # lost between calls costs only the steps since the last call.
+  out=/tmp/study; steps=${STEPS:?set STEPS}
+  sed -e "s/@STEPS@/$steps/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
+    docs/study/grid.toml.in > $R/grid.toml
+  python -m tools.sweep --spec $R/grid.toml --out $out --dry-run | tail -6
+  part study $(( DEADLINE - 45 )) python -m tools.sweep --spec $R/grid.toml --out $out --corun ${CORUN:-4} \
+    --stop-after $(( $(left) - 75 )) --no-progress
+  python -m tools.sweep --spec $R/grid.toml --out $out --status | tail -8
+  (cd $out && tar -cf - ledger.sqlite results pops/*/attempts.jsonl pops/*/worker.log pops/*/run/metrics.parquet \
+    2>/dev/null | xz -T0 -3 > $OUT/study.tar.xz); ls -la $OUT
 fi
+
 if [[ $1 == bench ]]; then  # the kernels compiled here that the staged cache lacked, for next time
   (cd ~/.cache && find warp -type f -newer /tmp/job_start | tar -cf - -T - | xz -T0 -6 \
     | split -b 15m -d - $OUT/warpcache-new.tar.xz.)

@@ -314,6 +314,22 @@ def parse(name: str, sac: SACConfig | None = None) -> AgentConfig:
   )
 
 
+def scale_schedules(cfg: AgentConfig, factor: float) -> AgentConfig:
+  """The config with its reset and ReDo intervals multiplied by `factor` (at least 1 each).
+
+  The study's intervals are for 1M-step runs; a run of S steps that should see as many resets and
+  recycling steps passes factor = S / 1M. Anything but 1 departs from the study.
+  """
+  if factor == 1.0:
+    return cfg
+  if not factor > 0:
+    raise ValueError(f"schedule scale must be > 0, got {factor}")
+  p = cfg.plasticity
+  reset = dataclasses.replace(p.reset, interval=max(round(p.reset.interval * factor), 1))
+  redo = dataclasses.replace(p.redo, interval=max(round(p.redo.interval * factor), 1))
+  return dataclasses.replace(cfg, plasticity=dataclasses.replace(p, reset=reset, redo=redo))
+
+
 def parse_many(names: list[str] | str) -> list[AgentConfig]:
   """Parses a list (or comma-separated string) of names; all are checked before any is returned."""
   if isinstance(names, str):

@@ -180,6 +180,9 @@ class TrainConfig:
   """Newest checkpoints kept in out_dir/checkpoints."""
   progress: bool = True
   """Show the tqdm progress line."""
+  schedule_scale: float = 1.0
+  """Multiplies the reset and ReDo intervals (`config.scale_schedules`); the study: 1. A shortened
+  run can pass total_steps / 1M to see as many resets as a 1M-step run (a labelled departure)."""
   cuda_graphs: bool = True
   """On CUDA, replay the iteration's parts (acting, storing, each update) as CUDA graphs."""
   concurrent_groups: bool = True
@@ -222,6 +225,8 @@ class TrainConfig:
         raise ValueError(f"{f} must be a positive int, got {v!r}")
     if self.random_steps < 0 or self.episode_len < 0 or self.overest_states < 0 or self.overest_rollouts < 0:
       raise ValueError("random_steps, episode_len, overest_states and overest_rollouts must be >= 0")
+    if not self.schedule_scale > 0:
+      raise ValueError(f"schedule_scale must be > 0, got {self.schedule_scale}")
     if self.overest_states > self.eval_episodes:
       raise ValueError(
         f"overest_states ({self.overest_states}) must be <= eval_episodes ({self.eval_episodes})"
@@ -248,6 +253,8 @@ class TrainConfig:
       out.append(f"random_steps={self.random_steps} (study: 10000)")
     if self.episode_len:
       out.append(f"episode_len={self.episode_len} (study: the task's time limit)")
+    if self.schedule_scale != 1.0:
+      out.append(f"schedule_scale={self.schedule_scale} (study: 1; reset and ReDo intervals scaled)")
     if self.replay_ratio not in (2, 16):
       out.append(f"replay_ratio={self.replay_ratio} (study: 2 or 16)")
     return out
@@ -346,7 +353,10 @@ class Trainer:
     self.groups = [slice(g * S, (g + 1) * S) for g in range(len(cfg.configs))]
     sac_cfg = cfg.sac_config()
     self.population = Population(
-      [(config.parse(c, sac_cfg), list(cfg.seeds)) for c in cfg.configs],
+      [
+        (config.scale_schedules(config.parse(c, sac_cfg), cfg.schedule_scale), list(cfg.seeds))
+        for c in cfg.configs
+      ],
       self.obs_dim,
       self.act_dim,
       self.device,
