@@ -54,6 +54,9 @@ class Args:
   """Repeats (median reported)."""
   graph: bool = True
   """Capture the step in a CUDA graph (CUDA only)."""
+  baseline: bool = True
+  """Also time a plain single-agent SAC (nn.Linear, torch.optim.Adam(capturable=True), one CUDA
+  graph), the reference for the P = 1 ratio."""
   out: str | None = None
   """Write the rows as JSON."""
 
@@ -82,6 +85,43 @@ def _fill(replay: Replay, P: int, obs_dim: int, act_dim: int, device, steps: int
     replay.add(obs, act, torch.rand(P, device=device), torch.randn(P, obs_dim, device=device), zeros, zeros)
 
 
+def _capture(step, device, graph: bool):
+  """(run, mode, note): the step as a CUDA graph replay when possible, else eager (and why)."""
+  for _ in range(3):
+    step()
+  if device.type != "cuda" or not graph:
+    return step, "eager", ""
+  try:
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+      for _ in range(3):
+        step()
+    torch.cuda.current_stream().wait_stream(s)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+      step()
+    return g.replay, "cuda-graph", ""
+  except Exception as e:  # report, don't hide: the row says eager and why
+    torch.cuda.synchronize()
+    return step, "eager", f"graph capture failed: {type(e).__name__}: {str(e)[:160]}"
+
+
+def _time(run, device, args: Args) -> float:
+  """Median seconds per call over `repeats` rounds of `iters` calls."""
+  times = []
+  for _ in range(args.repeats):
+    if device.type == "cuda":
+      torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(args.iters):
+      run()
+    if device.type == "cuda":
+      torch.cuda.synchronize()
+    times.append((time.perf_counter() - t0) / args.iters)
+  return statistics.median(times)
+
+
 def bench_one(args: Args, P: int, precision: str) -> dict:
   device = torch.device(args.device)
   torch.backends.cuda.matmul.allow_tf32 = precision == "tf32"
@@ -97,36 +137,8 @@ def bench_one(args: Args, P: int, precision: str) -> dict:
     with autocast:
       learner.update(state, replay.sample(args.batch))
 
-  for _ in range(3):
-    step()
-  mode, note = "eager", ""
-  run = step
-  if device.type == "cuda" and args.graph:
-    try:
-      s = torch.cuda.Stream()
-      s.wait_stream(torch.cuda.current_stream())
-      with torch.cuda.stream(s):
-        for _ in range(3):
-          step()
-      torch.cuda.current_stream().wait_stream(s)
-      g = torch.cuda.CUDAGraph()
-      with torch.cuda.graph(g):
-        step()
-      run, mode = g.replay, "cuda-graph"
-    except Exception as e:  # report, don't hide: the row says eager and why
-      note = f"graph capture failed: {type(e).__name__}: {str(e)[:160]}"
-      torch.cuda.synchronize()
-  times = []
-  for _ in range(args.repeats):
-    if device.type == "cuda":
-      torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(args.iters):
-      run()
-    if device.type == "cuda":
-      torch.cuda.synchronize()
-    times.append((time.perf_counter() - t0) / args.iters)
-  dt = statistics.median(times)
+  run, mode, note = _capture(step, device, args.graph)
+  dt = _time(run, device, args)
   flops = update_flops(args.obs_dim, args.act_dim, 256, args.batch) * P
   finite = bool(torch.isfinite(state.log_alpha).all())
   return {
@@ -138,6 +150,96 @@ def bench_one(args: Args, P: int, precision: str) -> dict:
     "tflops": flops / dt / 1e12,
     "replay_capacity_per_agent": args.capacity,
     "finite": finite,
+    "note": note,
+  }
+
+
+def _mlp(i: int, o: int, hidden: int, device) -> torch.nn.Module:
+  nn = torch.nn
+  layers = [nn.Linear(i, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, o)]
+  return nn.Sequential(*layers).to(device)
+
+
+def bench_baseline(args: Args, precision: str) -> dict:
+  """A plain single-agent SAC update (twin critics, tanh-Gaussian actor, learned temperature,
+  Polyak targets) written the usual way, as the P = 1 reference: replay sample, critic, actor and
+  temperature steps and the target update, captured in one CUDA graph when on CUDA."""
+  device = torch.device(args.device)
+  torch.backends.cuda.matmul.allow_tf32 = precision == "tf32"
+  torch.manual_seed(0)
+  D, A, H, B = args.obs_dim, args.act_dim, 256, args.batch
+  actor = _mlp(D, 2 * A, H, device)
+  q1, q2 = _mlp(D + A, 1, H, device), _mlp(D + A, 1, H, device)
+  t1, t2 = _mlp(D + A, 1, H, device), _mlp(D + A, 1, H, device)
+  t1.load_state_dict(q1.state_dict())
+  t2.load_state_dict(q2.state_dict())
+  log_alpha = torch.zeros((), device=device, requires_grad=True)
+  cuda = device.type == "cuda"
+  opt_q = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=3e-4, capturable=cuda)
+  opt_a = torch.optim.Adam(actor.parameters(), lr=3e-4, capturable=cuda)
+  opt_t = torch.optim.Adam([log_alpha], lr=3e-4, capturable=cuda)
+  N = args.capacity
+  buf = {
+    "obs": torch.randn(N, D, device=device),
+    "act": torch.rand(N, A, device=device) * 2 - 1,
+    "rew": torch.rand(N, device=device),
+    "nobs": torch.randn(N, D, device=device),
+    "done": torch.zeros(N, device=device),
+  }
+  autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+  target_pairs = [(t, q) for t, q in ((t1, q1), (t2, q2))]
+
+  def pi(o):
+    mu, raw = actor(o).chunk(2, dim=-1)
+    log_std = -5.0 + 3.5 * (torch.tanh(raw) + 1.0)
+    std = log_std.exp()
+    u = mu + std * torch.randn_like(mu)
+    logp = (-0.5 * ((u - mu) / std).pow(2) - log_std - 0.9189385).sum(-1)
+    logp = logp - (2.0 * (0.6931472 - u - torch.nn.functional.softplus(-2.0 * u))).sum(-1)
+    return torch.tanh(u), logp
+
+  def step():
+    idx = torch.randint(0, N, (B,), device=device)
+    o, a, r, no, d = (buf[k][idx] for k in ("obs", "act", "rew", "nobs", "done"))
+    with autocast:
+      alpha = log_alpha.exp().detach()
+      with torch.no_grad():
+        a2, lp2 = pi(no)
+        x2 = torch.cat([no, a2], -1)
+        y = r + 0.99 * (1 - d) * (torch.min(t1(x2), t2(x2)).squeeze(-1) - alpha * lp2)
+      x = torch.cat([o, a], -1)
+      lq = (q1(x).squeeze(-1) - y).pow(2).mean() + (q2(x).squeeze(-1) - y).pow(2).mean()
+    opt_q.zero_grad(set_to_none=False)
+    lq.backward()
+    opt_q.step()
+    with autocast:
+      an, lp = pi(o)
+      xa = torch.cat([o, an], -1)
+      la = (alpha * lp - torch.min(q1(xa), q2(xa)).squeeze(-1)).mean()
+    opt_a.zero_grad(set_to_none=False)
+    la.backward()
+    opt_a.step()
+    lt = -(log_alpha * (lp.detach() + A / 2.0)).mean()
+    opt_t.zero_grad(set_to_none=False)
+    lt.backward()
+    opt_t.step()
+    with torch.no_grad():
+      for t, q in target_pairs:
+        for pt, pq in zip(t.parameters(), q.parameters(), strict=True):
+          pt.lerp_(pq, 0.005)
+
+  run, mode, note = _capture(step, device, args.graph)
+  dt = _time(run, device, args)
+  flops = update_flops(D, A, H, B)
+  return {
+    "P": 1,
+    "precision": precision,
+    "mode": f"baseline {mode}",
+    "us_per_update": dt * 1e6,
+    "agent_updates_per_s": 1 / dt,
+    "tflops": flops / dt / 1e12,
+    "replay_capacity_per_agent": N,
+    "finite": bool(torch.isfinite(log_alpha).all()),
     "note": note,
   }
 
@@ -155,12 +257,22 @@ def main(argv: list[str] | None = None) -> list[dict]:
       r = rows[-1]
       print(f"P={P} {prec} {r.get('mode')} {r.get('agent_updates_per_s', float('nan')):.4g} agent-updates/s "
             f"{r.get('tflops', float('nan')):.3g} TFLOP/s {r.get('note', '')}", flush=True)
+  if args.baseline:
+    for prec in args.precisions:
+      try:
+        rows.append(bench_baseline(args, prec))
+      except Exception as e:
+        note = f"{type(e).__name__}: {e}"[:300]
+        rows.append({"P": 1, "precision": prec, "mode": "baseline failed", "note": note})
+      r = rows[-1]
+      us = r.get("us_per_update", float("nan"))
+      print(f"baseline {prec} {r.get('mode')} {us:.4g} us/update {r.get('note', '')}", flush=True)
   print(f"\n{name}, {datetime.date.today()}, config {args.config}, obs {args.obs_dim}, act {args.act_dim}, "
         f"B {args.batch}: `{' '.join(sys.argv)}`\n")
   print("| P | precision | mode | µs/update | agent-updates/s | TFLOP/s | replay/agent |")
   print("|---|---|---|---|---|---|---|")
   for r in rows:
-    if r.get("mode") == "failed":
+    if r.get("mode", "").endswith("failed"):
       print(f"| {r['P']} | {r['precision']} | failed | | | | {r['note']} |")
       continue
     print(f"| {r['P']} | {r['precision']} | {r['mode']} | {r['us_per_update']:.0f} | "
