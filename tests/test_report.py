@@ -532,3 +532,32 @@ def test_report_end_to_end_in_chromium(tmp_path):
   assert not seen["errors"], seen["errors"]
   assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 50_000
   assert seen["height"] > 3000  # the whole page laid out, figures included
+
+
+def test_learning_curves_summary_and_figures(tmp_path):
+  """tools.curves: per-seed last-10 scores and final returns, averaged over seeds, by hand."""
+  import pyarrow as pa
+  import pyarrow.parquet as pq
+
+  from bitterwarp.tools import curves
+
+  rows = []
+  for seed in (0, 1, 2):
+    for k in range(12):  # 12 evaluation points; return = seed + k, success = k / 11 on mw only
+      for task, succ in (("hopper-hop", float("nan")), ("mw-reach", k / 11)):
+        rows.append({"task": task, "config": "none+none+none", "replay_ratio": 2, "seed": seed,
+                     "env_steps": 1000 * (k + 1), "return": float(seed + k), "success": succ})  # fmt: skip
+  path = tmp_path / "rows.parquet"
+  pq.write_table(pa.Table.from_pylist(rows), path)
+  pq.write_table(pa.Table.from_pylist(rows[:5]), tmp_path / "dup.parquet")  # duplicates count once
+  s = curves.main([str(path), str(tmp_path / "dup.parquet"), "--out", str(tmp_path / "out")])
+  hop = s[s["task"] == "hopper-hop"].iloc[0]
+  assert hop["seeds"] == 3 and hop["last_step"] == 12_000
+  assert hop["final_return"] == pytest.approx(np.mean([11, 12, 13]))
+  assert hop["score"] == pytest.approx(np.mean([np.mean(np.arange(2, 12) + s_) for s_ in range(3)]))
+  mw = s[s["task"] == "mw-reach"].iloc[0]
+  assert mw["success_score"] == pytest.approx(np.mean(np.arange(2, 12) / 11))
+  assert np.isnan(hop["success_score"])
+  for name in ("hopper-hop_rr2_return.png", "mw-reach_rr2_return.png", "mw-reach_rr2_success.png"):
+    assert (tmp_path / "out" / name).stat().st_size > 1000
+  assert "| mw-reach | 2 | none+none+none | 3 | 12,000 |" in (tmp_path / "out" / "curves.md").read_text()
