@@ -592,11 +592,16 @@ class Trainer:
 
   def evaluate(self) -> list[dict]:
     """Runs the evaluation point: returns, overestimation and learner metrics; appends the rows."""
+    return _drain(self.evaluate_steps())
+
+  def evaluate_steps(self):
+    """`evaluate` as a generator: yields every few world steps (`run_together` interleaves other
+    trainers there), returns the new rows."""
     cfg, pop = self.cfg, self.population
     t0 = time.perf_counter()
     self.check_health()
     live = self._live.clone()
-    ev = self.evaluator.run(
+    ev = yield from self.evaluator.run_steps(
       pop, self.groups, self.eval_index, live, seed=cfg.env_seed + 2 + self.eval_index, streams=self._streams
     )
     counter = metrics.METRIC_COUNTER + self.eval_index
@@ -791,12 +796,7 @@ class Trainer:
     Returns a summary: env steps, updates, wall time, measured rates, stopped agents, the Parquet
     path and the rows logged so far.
     """
-    steps = self.steps(until, deadline)
-    while True:
-      try:
-        next(steps)
-      except StopIteration as done:
-        return done.value
+    return _drain(self.steps(until, deadline))
 
   # -- running several trainers together -------------------------------------------------------
 
@@ -858,7 +858,7 @@ class Trainer:
           while self.next_log <= step:
             self.next_log += cfg.log_interval
         if step >= self.next_eval or (final and self.last_eval_step != step):
-          rows = self.evaluate()
+          rows = yield from self.evaluate_steps()
           self._log_eval(logger, rows)
           while self.next_eval <= step:
             self.next_eval += cfg.eval_interval
@@ -890,6 +890,15 @@ class Trainer:
       "parquet": str(logger.parquet_path),
       "rows": list(self.rows),
     }
+
+
+def _drain(gen):
+  """Runs a generator to its end; returns its return value."""
+  while True:
+    try:
+      next(gen)
+    except StopIteration as done:
+      return done.value
 
 
 def run_together(trainers, until: int | None = None, deadline: float | None = None) -> list:

@@ -266,11 +266,22 @@ class Evaluator:
     self._g_roll_policy = graphs.Graphed(roll_policy, dev, enabled=on, name="rollout_policy")
     self._g_roll_acc = graphs.Graphed(roll_acc, dev, enabled=on, name="rollout_acc")
 
-  @torch.no_grad()
-  def run(
-    self, population, groups, eval_index: int, live: torch.Tensor, seed: int, streams=None
-  ) -> dict[str, torch.Tensor]:
+  def run(self, population, groups, eval_index: int, live: torch.Tensor, seed: int, streams=None):
+    """Evaluates every agent; see `run_steps` (this runs it to the end)."""
+    gen = self.run_steps(population, groups, eval_index, live, seed, streams)
+    while True:
+      try:
+        next(gen)
+      except StopIteration as done:
+        return done.value
+
+  def run_steps(
+    self, population, groups, eval_index: int, live: torch.Tensor, seed: int, streams=None, every: int = 8
+  ):
     """Evaluates every agent; agents with live[p] false act with zeros (their metrics are junk).
+
+    A generator: yields every `every` world steps, so a caller can interleave other work (other
+    trainers' iterations, `loop.run_together`); returns the metrics.
 
     Args:
       population: the `Population` (always the same one: buffers and graphs are made for it).
@@ -285,6 +296,11 @@ class Evaluator:
       MetaWorld) and, with K > 0, overestimation, overestimation_plain, q_states, mc_soft_return,
       mc_return.
     """
+    # Grad mode is global: no_grad is entered around the work between yields, never across one
+    # (the interleaved trainers' updates need autograd).
+    return (yield from self._run_steps(population, groups, eval_index, live, seed, streams, every))
+
+  def _run_steps(self, population, groups, eval_index, live, seed, streams, every):
     w, P, n, T = self.world, self.P, self.n, self.T
     self._bind(population, groups, streams, live.device)
     w.reset(seed=seed)
@@ -294,11 +310,14 @@ class Evaluator:
     self._live_w.copy_(live.repeat_interleave(n)[:, None])
     snaps = {}
     for t in range(T):
-      if t in self.times:
-        snaps[t] = w.save()
-      self._g_eval_act()
-      w.step(self._act)
-      self._g_eval_acc()
+      with torch.no_grad():
+        if t in self.times:
+          snaps[t] = w.save()
+        self._g_eval_act()
+        w.step(self._act)
+        self._g_eval_acc()
+      if t % every == every - 1:
+        yield
     ret = self._ret.view(P, n)
     out = {"return": ret.mean(dim=1), "return_std": ret.std(dim=1, correction=0)}
     if self.suite == "metaworld":
@@ -306,10 +325,10 @@ class Evaluator:
     else:
       out["success"] = torch.full((P,), float("nan"), dtype=torch.float64, device=ret.device)
     if self.rollout is not None:
-      out.update(self._overestimation(population, groups, snaps, eval_index, live))
+      out.update((yield from self._overestimation(population, groups, snaps, eval_index, live, every)))
     return {k: v.to(device=live.device, dtype=torch.float32) for k, v in out.items()}
 
-  def _overestimation(self, population, groups, snaps, eval_index, live):
+  def _overestimation(self, population, groups, snaps, eval_index, live, every):
     rw, P, n, K, R, T = self.rollout, self.P, self.n, self.K, self.R, self.T
     nw = P * K * R
     src = np.arange(nw) // R  # (p K + k)
@@ -323,11 +342,12 @@ class Evaluator:
     counter0 = ROLLOUT_COUNTER + eval_index * _ROLLOUT_STRIDE
     first, q_sa, alphas = [], [], []
     for ln, st, sl in zip(population.learners, population.states, groups, strict=True):
-      eps = prng.normal(st.seeds, prng.Stream.ACT, counter0, (K, act_dim))
-      a0, _ = ln._policy(st.actor, s0[sl], eps)
-      first.append(a0)
-      q_sa.append(ln.q_values(st.critic, st.critic_buffers, s0[sl], a0).mean(dim=1))  # [P_g, K]
-      alphas.append(torch.exp(st.log_alpha))
+      with torch.no_grad():
+        eps = prng.normal(st.seeds, prng.Stream.ACT, counter0, (K, act_dim))
+        a0, _ = ln._policy(st.actor, s0[sl], eps)
+        first.append(a0)
+        q_sa.append(ln.q_values(st.critic, st.critic_buffers, s0[sl], a0).mean(dim=1))  # [P_g, K]
+        alphas.append(torch.exp(st.log_alpha))
     a0 = torch.cat(first)  # [P, K, A]
     q_sa = torch.cat(q_sa).to(torch.float64)
     self._alpha.copy_(torch.cat(alphas).to(torch.float64).repeat_interleave(K * R))  # [P K R]
@@ -338,13 +358,16 @@ class Evaluator:
     self._disc.fill_(1.0)
     self._ctr.fill_(counter0)
     for tau in range(T - min(self.times)):
-      if tau == 0:
-        act = a0[:, :, None, :].expand(P, K, R, act_dim).reshape(nw, act_dim)
-        self._r_act.copy_(torch.where(self._r_live, act, 0.0))
-      else:
-        self._g_roll_policy()
-      rw.step(self._r_act)
-      self._g_roll_acc()
+      with torch.no_grad():
+        if tau == 0:
+          act = a0[:, :, None, :].expand(P, K, R, act_dim).reshape(nw, act_dim)
+          self._r_act.copy_(torch.where(self._r_live, act, 0.0))
+        else:
+          self._g_roll_policy()
+        rw.step(self._r_act)
+        self._g_roll_acc()
+      if tau % every == every - 1:
+        yield
     mc_soft = self._soft.view(P, K, R).mean(dim=2)
     mc_plain = self._plain.view(P, K, R).mean(dim=2)
     return {
