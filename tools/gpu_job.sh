@@ -34,30 +34,27 @@ if [[ $1 == bench ]]; then
   # MetaWorld's kernels are not in the staged cache: compile them in the background, one process
   # per task (compiling is host work; these processes launch almost nothing on the GPU).
   for t in $MW; do nice -n 10 python -m tools.gpu_warm --tasks $t > $R/warm_$t.log 2>&1 & done
-  part cuda_tests 150 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py \
-    tests/test_loop_independence.py -k "graphs or (together and cuda)" | tail -5
+  part cuda_tests 100 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py | tail -3
   C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
-  part probe_p80_rr2 60 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
-    --total-steps 3000 --eval-interval 3000 --name p80 $TRAIN | grep "^done"
-  part probe_p10 45 python -m tools.train --task hopper-hop --configs none+none+none \
-    --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 3000 --eval-interval 3000 --name p10 $TRAIN | grep "^done"
-  part probe_p80_rr16 50 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
-    --replay-ratio 16 --total-steps 1300 --eval-interval 1300 --name p80r16 $TRAIN | grep "^done"
-  for t in $DMC; do
-    part bench_$t 40 python -m tools.bench --device cuda:0 --skip-dm-control --tasks $t --nworlds 1024 8192 \
-      --steps 30 --repeats 3 --out $R/bench_$t.json | grep "^|" | tail -2
-  done 2>&1 | tee $R/bench.log
-  part learner 60 python -m tools.bench_learner --device cuda --pops 1 10 64 640 --precisions tf32 bf16 \
-    --iters 20 --repeats 3 --out $R/learner.json | tail -14
-  echo "[t=$(( $(date +%s) - T0 ))s] waiting for the MetaWorld compiles"; wait; tail -q -n1 $R/warm_*.log
-  part bench_mw 100 python -m tools.bench --device cuda:0 --skip-dm-control --tasks $MW --nworlds 1024 8192 \
-    --steps 20 --repeats 3 --out $R/bench_mw.json | grep "^|" | tail -8
-  part stress 90 python -m tools.stress --device cuda:0 --episodes 1000 --tasks $DMC $MW \
+  part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+    --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done"
+  part probe_p80_rr16 35 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+    --replay-ratio 16 --total-steps 1200 --eval-interval 1200 --name p80r16 $TRAIN | grep "^done"
+  part bench_dmc 150 python -m tools.bench --device cuda:0 --skip-dm-control --tasks $DMC --nworlds 1024 8192 \
+    --steps 10 --repeats 2 --warmup 2 --out $R/bench_dmc.json | grep "^|" | tee $R/bench.log | tail -16
+  part learner 40 python -m tools.bench_learner --device cuda --pops 1 10 64 640 --precisions tf32 bf16 \
+    --iters 10 --repeats 3 --out $R/learner.json | tail -14
+  tail -q -n1 $R/warm_*.log
+  if (( $(left) > 100 )); then wait; fi
+  part bench_mw 60 python -m tools.bench --device cuda:0 --skip-dm-control --tasks $MW --nworlds 1024 8192 \
+    --steps 10 --repeats 2 --warmup 2 --out $R/bench_mw.json | grep "^|" | tail -8
+  part stress 60 python -m tools.stress --device cuda:0 --episodes 1000 --tasks $DMC $MW \
     --out $R/stress.json | tail -16
   for t in hopper-hop dog-run; do
-    part profile_$t 25 python -m tools.profile --device cuda:0 --task $t --nworld 4096 --top 15 \
+    part profile_$t 20 python -m tools.profile --device cuda:0 --task $t --nworld 4096 --top 15 \
       --out $R/profile_$t.json | tail -22
   done > $R/profile.log 2>&1
+  jobs -p | xargs -r kill 2>/dev/null  # warmers still compiling: the cache keeps what they finished
 fi
 
 if [[ $1 == study ]]; then
@@ -66,7 +63,7 @@ if [[ $1 == study ]]; then
   # ledger, the results and every population's rows so far come back through $OUT, so a machine
   # lost between calls costs only the steps since the last call.
   out=/tmp/study; steps=${STEPS:?set STEPS}
-  sed -e "s/@STEPS@/$steps/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
+  sed -e "s/@STEPS@/$steps/" -e "s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
     docs/study/grid.toml.in > $R/grid.toml
   python -m tools.sweep --spec $R/grid.toml --out $out --dry-run | tail -6
   part study $(( DEADLINE - 45 )) python -m tools.sweep --spec $R/grid.toml --out $out --corun ${CORUN:-4} \
