@@ -37,7 +37,7 @@ if [[ $1 == bench ]]; then
   part cuda_tests 100 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py | tail -3
   C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
   part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
-    --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done"
+    --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
   part probe_p80_rr16 35 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --replay-ratio 16 --total-steps 1200 --eval-interval 1200 --name p80r16 $TRAIN | grep "^done"
   part bench_dmc 150 python -m tools.bench --device cuda:0 --skip-dm-control --tasks $DMC --nworlds 1024 8192 \
@@ -62,7 +62,14 @@ if [[ $1 == study ]]; then
   # checkpoint at the deadline and resume on the next call while the machine stays warm. The
   # ledger, the results and every population's rows so far come back through $OUT, so a machine
   # lost between calls costs only the steps since the last call.
-  out=/tmp/study; steps=${STEPS:?set STEPS}
+  out=/tmp/study
+  if [[ -z $STEPS ]]; then  # size the grid from the probe (this machine's bench call, else now)
+    C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
+    [[ -s /tmp/probe.txt ]] || python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+      --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
+    STEPS=$(python3 tools/study_steps.py /tmp/probe.txt $(left) ${CORUN:-4})
+  fi
+  steps=$STEPS; echo "study: $steps env steps per agent"
   sed -e "s/@STEPS@/$steps/" -e "s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
     docs/study/grid.toml.in > $R/grid.toml
   python -m tools.sweep --spec $R/grid.toml --out $out --dry-run | tail -6
