@@ -30,31 +30,38 @@ MW="mw-reach mw-push mw-hammer mw-sweep mw-coffee-push mw-stick-pull mw-hand-ins
 TRAIN="--device cuda --no-progress --no-tensorboard --eval-episodes 2 --overest-states 1 \
   --overest-rollouts 2 --random-steps 1000 --log-interval 500 --checkpoint-interval 1000000"
 
-if [[ $1 == bench ]]; then
+if [[ $1 == prep ]]; then
   # MetaWorld's kernels are not in the staged cache: compile them in the background, one process
-  # per task (compiling is host work; these processes launch almost nothing on the GPU).
-  for t in $MW; do nice -n 10 python -m tools.gpu_warm --tasks $t > $R/warm_$t.log 2>&1 & done
+  # per task, in sessions of their own (setsid) so they go on compiling between calls.
+  mkdir -p /tmp/warm
+  for t in $MW; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
   part cuda_tests 100 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py | tail -3
   C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
   part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
-  part probe_p80_rr16 35 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
-    --replay-ratio 16 --total-steps 1200 --eval-interval 1200 --name p80r16 $TRAIN | grep "^done"
+  cp /tmp/probe.txt $R/
+fi
+
+if [[ $1 == bench ]]; then
   part bench_dmc 150 python -m tools.bench --device cuda:0 --skip-dm-control --tasks $DMC --nworlds 1024 8192 \
     --steps 10 --repeats 2 --warmup 2 --out $R/bench_dmc.json | grep "^|" | tee $R/bench.log | tail -16
   part learner 40 python -m tools.bench_learner --device cuda --pops 1 10 64 640 --precisions tf32 bf16 \
     --iters 10 --repeats 3 --out $R/learner.json | tail -14
-  tail -q -n1 $R/warm_*.log
-  if (( $(left) > 100 )); then wait; fi
-  part bench_mw 60 python -m tools.bench --device cuda:0 --skip-dm-control --tasks $MW --nworlds 1024 8192 \
-    --steps 10 --repeats 2 --warmup 2 --out $R/bench_mw.json | grep "^|" | tail -8
-  part stress 60 python -m tools.stress --device cuda:0 --episodes 1000 --tasks $DMC $MW \
-    --out $R/stress.json | tail -16
+  C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
+  part probe_p80_rr16 35 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+    --replay-ratio 16 --total-steps 1200 --eval-interval 1200 --name p80r16 $TRAIN | grep "^done"
   for t in hopper-hop dog-run; do
     part profile_$t 20 python -m tools.profile --device cuda:0 --task $t --nworld 4096 --top 15 \
       --out $R/profile_$t.json | tail -22
   done > $R/profile.log 2>&1
-  jobs -p | xargs -r kill 2>/dev/null  # warmers still compiling: the cache keeps what they finished
+fi
+
+if [[ $1 == mw ]]; then
+  tail -q -n2 /tmp/warm/*.log
+  part bench_mw 80 python -m tools.bench --device cuda:0 --skip-dm-control --tasks $MW --nworlds 1024 8192 \
+    --steps 10 --repeats 2 --warmup 2 --out $R/bench_mw.json | grep "^|" | tail -8
+  part stress 80 python -m tools.stress --device cuda:0 --episodes 1000 --tasks $DMC $MW \
+    --out $R/stress.json | tail -16
 fi
 
 if [[ $1 == study ]]; then
@@ -80,7 +87,7 @@ if [[ $1 == study ]]; then
     2>/dev/null | xz -T0 -3 > $OUT/study.tar.xz); ls -la $OUT
 fi
 
-if [[ $1 == bench ]]; then  # the kernels compiled here that the staged cache lacked, for next time
+if [[ $1 == mw ]]; then  # the kernels compiled here that the staged cache lacked, for next time
   (cd ~/.cache && find warp -type f -newer /tmp/job_start | tar -cf - -T - | xz -T0 -6 \
     | split -b 15m -d - $OUT/warpcache-new.tar.xz.)
 fi
