@@ -92,7 +92,14 @@ class TopBandit(FixedBeta):
 
   def __init__(self, cfg: TopConfig):
     self.cfg = cfg
-    self._arms = torch.tensor(cfg.arms, dtype=torch.float32)
+    self._arms: dict[torch.device, torch.Tensor] = {}  # the arms' betas, one copy per device
+
+  def _arms_on(self, device) -> torch.Tensor:
+    # Made on first use (eagerly, before any CUDA graph capture: a capture cannot copy from host).
+    device = torch.device(device)
+    if device not in self._arms:
+      self._arms[device] = torch.tensor(self.cfg.arms, dtype=torch.float32, device=device)
+    return self._arms[device]
 
   def init_state(self, seeds):
     P, dev, n = seeds.shape[0], seeds.device, len(self.cfg.arms)
@@ -141,7 +148,7 @@ class TopBandit(FixedBeta):
     st["count"].add_(m.to(torch.int64))
     st["episodes"].add_(m.to(torch.int64))
     st["prev"].copy_(torch.where(m, returns.to(torch.float32), st["prev"]))
-    st["beta"].copy_(self._arms.to(returns.device)[st["arm"]])
+    st["beta"].copy_(self._arms_on(returns.device)[st["arm"]])
 
 
 class Gpl(FixedBeta):
