@@ -8,6 +8,11 @@ For every task and world count it measures:
   started from the env's initial states, random ctrl drawn before each timed repeat); on CUDA one
   `mjw.step` captured in a graph and replayed with `wp.capture_launch`, as mujoco_warp's own
   benchmark does;
+- the env's physics alone on its own trajectory: the same random actions and action mapping
+  (ctrl clipping, or MetaWorld's mocap), then the task's substeps of `mjw.step`, on the world's
+  own Data, one captured graph per control step on CUDA, nothing else (no `step1`, task kernels,
+  bookkeeping or resets). Unlike raw, it follows the states the env visits, so env/physics is
+  the cost of what the env adds;
 - the cost of refilling the initial-state pool: `world.sync()` after every world reset, and
   `task.sample_initial` on all slots;
 - on the CPU, once per task: dm_control's `env.step` and raw `mujoco.mj_step` on the task's MjModel.
@@ -194,6 +199,7 @@ def bench_world(task_name: str, nworld: int, device: wp.Device, cfg: Config) -> 
   overflow_worlds = int(np.count_nonzero(world.sticky_overflow.numpy() & int(world_lib.BUFFER_OVERFLOW)))
 
   raw = _bench_raw(world, steps * n_sub, device, cfg)
+  physics = _bench_physics(world, steps, device, cfg)
 
   # Pool refill: every slot stale, as after all worlds reset.
   with wp.ScopedDevice(device):
@@ -225,6 +231,8 @@ def bench_world(task_name: str, nworld: int, device: wp.Device, cfg: Config) -> 
     "raw_step_thread_cpu_ms": raw["cpu_s"] * 1e3,
     "raw_phys_steps_per_s": raw["phys_steps_per_s"],
     "env_over_raw": env_phys / raw["phys_steps_per_s"],
+    "physics_phys_steps_per_s": physics["phys_steps_per_s"],
+    "env_over_physics": env_phys / physics["phys_steps_per_s"],
     "sync_ms": t_sync * 1e3,
     "sample_initial_ms": t_sample * 1e3,
     "sync_every": sync_every,
@@ -233,6 +241,51 @@ def bench_world(task_name: str, nworld: int, device: wp.Device, cfg: Config) -> 
     "overflow_worlds": overflow_worlds,
     "raw_overflow_worlds": raw["overflow_worlds"],
   }
+
+
+@wp.kernel(enable_backward=False)
+def _advance_steps(
+  # Data out:
+  steps_out: wp.array(dtype=int),  # (nworld,)
+):
+  worldid = wp.tid()
+  steps_out[worldid] = steps_out[worldid] + 1
+
+
+def _bench_physics(world: world_lib.World, steps: int, device: wp.Device, cfg: Config) -> dict:
+  """The env's action path and substeps on its own Data (see the module docstring)."""
+  m, d, n = world.m, world.d, world.nworld
+  apply_action = getattr(world.task, "apply_action", None)
+
+  def body():
+    world.random_actions()  # keyed by the step counter, advanced below: a fresh action each step
+    if apply_action is not None:
+      apply_action(world)
+    elif world.mjm.nu:
+      wp.launch(
+        world_lib._set_ctrl, dim=(n, world.mjm.nu), inputs=[world.ctrlrange, world.actions], outputs=[d.ctrl]
+      )
+    for _ in range(world.n_substeps):
+      mjw.step(m, d)
+    wp.launch(_advance_steps, dim=n, outputs=[world.steps])
+
+  with wp.ScopedDevice(device):
+    body()
+    if device.is_cuda:
+      with wp.ScopedCapture(device=device) as cap:
+        body()
+      graph = cap.graph
+      one = lambda: wp.capture_launch(graph)
+    else:
+      one = body
+
+    def run():
+      for _ in range(steps):
+        one()
+
+    wall, cpu = median_times(run, cfg.repeats, device)
+  step_s = wall / steps / world.n_substeps
+  return {"step_s": step_s, "cpu_s": cpu / steps / world.n_substeps, "phys_steps_per_s": n / step_s}
 
 
 def _bench_raw(world: world_lib.World, nsteps: int, device: wp.Device, cfg: Config) -> dict:
@@ -385,6 +438,8 @@ def markdown(result: dict) -> str:
     "env phys steps/s",
     "raw mjw phys steps/s",
     "env/raw",
+    "same-path physics phys steps/s",
+    "env/physics",
     "sync ms",
     "sample_initial ms",
     "sync us/ctrl step",
@@ -404,6 +459,8 @@ def markdown(result: dict) -> str:
         fmt(r["env_phys_steps_per_s"]),
         fmt(r["raw_phys_steps_per_s"]),
         f"{r['env_over_raw']:.2f}",
+        fmt(r.get("physics_phys_steps_per_s")),
+        f"{r['env_over_physics']:.2f}" if "env_over_physics" in r else "",
         fmt(r["sync_ms"]),
         fmt(r["sample_initial_ms"]),
         f"{fmt(r['sync_amortized_us_per_ctrl_step'])} (every {r['sync_every']})",
