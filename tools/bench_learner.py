@@ -187,7 +187,6 @@ def bench_baseline(args: Args, precision: str) -> dict:
     "done": torch.zeros(N, device=device),
   }
   autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
-  target_pairs = [(t, q) for t, q in ((t1, q1), (t2, q2))]
 
   def pi(o):
     mu, raw = actor(o).chunk(2, dim=-1)
@@ -224,7 +223,7 @@ def bench_baseline(args: Args, precision: str) -> dict:
     lt.backward()
     opt_t.step()
     with torch.no_grad():
-      for t, q in target_pairs:
+      for t, q in ((t1, q1), (t2, q2)):
         for pt, pq in zip(t.parameters(), q.parameters(), strict=True):
           pt.lerp_(pq, 0.005)
 

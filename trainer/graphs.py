@@ -12,6 +12,9 @@ first calls (counters it keeps on the host would not advance on replay).
 `fork` runs one function per config group, each on its own CUDA stream, and joins them: groups
 are independent (every op is per agent), and a group of a few agents is far too small to fill
 the GPU, so their kernels overlap. Inside a capture this makes parallel branches of the graph.
+
+`run_to_end` drains the generators through which a trainer's and an evaluator's steps yield to
+`loop.run_together`, which interleaves several trainers, each on its own stream.
 """
 
 from __future__ import annotations
@@ -35,10 +38,8 @@ class Graphed:
     name: for the log line if capture fails (then it runs eagerly from there on).
   """
 
-  def __init__(
-    self, fn: Callable, device, warmup: int = 2, enabled: bool = True, name: str = "", pool=None
-  ):
-    self.fn, self.warmup, self.name, self.pool = fn, warmup, name or getattr(fn, "__name__", "fn"), pool
+  def __init__(self, fn: Callable, device, warmup: int = 2, enabled: bool = True, name: str = ""):
+    self.fn, self.warmup, self.name = fn, warmup, name or getattr(fn, "__name__", "fn")
     self.enabled = enabled and torch.device(device).type == "cuda"
     self.calls = 0
     self.graph: torch.cuda.CUDAGraph | None = None
@@ -62,7 +63,7 @@ class Graphed:
       return out
     graph = torch.cuda.CUDAGraph()
     try:
-      with torch.cuda.graph(graph, pool=self.pool):
+      with torch.cuda.graph(graph):
         out = self.fn()
     except Exception as e:  # say so once, and keep training eagerly
       self.enabled, self.error = False, f"{type(e).__name__}: {e}"
@@ -72,6 +73,15 @@ class Graphed:
     self.graph, self.out = graph, out
     graph.replay()
     return out
+
+
+def run_to_end(gen):
+  """Runs a generator (a trainer's or an evaluator's steps) to its end; returns its return value."""
+  while True:
+    try:
+      next(gen)
+    except StopIteration as done:
+      return done.value
 
 
 def group_streams(device, n: int) -> list[torch.cuda.Stream] | None:

@@ -100,7 +100,7 @@ class _Side:
     ep_ret: running episode return per world [P W].
     W: worlds per agent.
     counter: offset of the behaviour-noise counter (the env-step counter is added).
-    live: the trainer's live mask [P]; `mask` repeats it per world.
+    live_agents: the trainer's live mask [P] (the `live` property repeats it per world).
   """
 
   world: World
@@ -592,7 +592,7 @@ class Trainer:
 
   def evaluate(self) -> list[dict]:
     """Runs the evaluation point: returns, overestimation and learner metrics; appends the rows."""
-    return _drain(self.evaluate_steps())
+    return graphs.run_to_end(self.evaluate_steps())
 
   def evaluate_steps(self):
     """`evaluate` as a generator: yields every few world steps (`run_together` interleaves other
@@ -796,7 +796,7 @@ class Trainer:
     Returns a summary: env steps, updates, wall time, measured rates, stopped agents, the Parquet
     path and the rows logged so far.
     """
-    return _drain(self.steps(until, deadline))
+    return graphs.run_to_end(self.steps(until, deadline))
 
   # -- running several trainers together -------------------------------------------------------
 
@@ -890,15 +890,6 @@ class Trainer:
       "parquet": str(logger.parquet_path),
       "rows": list(self.rows),
     }
-
-
-def _drain(gen):
-  """Runs a generator to its end; returns its return value."""
-  while True:
-    try:
-      next(gen)
-    except StopIteration as done:
-      return done.value
 
 
 def run_together(trainers, until: int | None = None, deadline: float | None = None) -> list:

@@ -268,12 +268,7 @@ class Evaluator:
 
   def run(self, population, groups, eval_index: int, live: torch.Tensor, seed: int, streams=None):
     """Evaluates every agent; see `run_steps` (this runs it to the end)."""
-    gen = self.run_steps(population, groups, eval_index, live, seed, streams)
-    while True:
-      try:
-        next(gen)
-      except StopIteration as done:
-        return done.value
+    return graphs.run_to_end(self.run_steps(population, groups, eval_index, live, seed, streams))
 
   def run_steps(
     self, population, groups, eval_index: int, live: torch.Tensor, seed: int, streams=None, every: int = 8
