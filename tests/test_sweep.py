@@ -491,3 +491,29 @@ def test_corun_with_stop_after_resumes_to_the_reference_results(reference, spec_
   assert len(workers) == 1, workers  # one slot ran both populations
   assert any(e["kind"] == "requeued" and "deadline" in (e["detail"] or "") for e in events)
   _assert_tables_equal(sweep.read_results(out), ref_table)
+
+
+def test_corun_worker_reports_a_population_it_cannot_build_and_runs_the_rest(tmp_path):
+  """A co-run bundle where one population's directory holds another run's checkpoint: that one
+  gets its error, the other trains to the end and returns its results."""
+  import dataclasses
+
+  loop = {"eval_episodes": 1, "overest_states": 0, "episode_len": 15, "hidden": (16, 16),
+          "batch_size": 16, "checkpoint_interval": 30, "replay_capacity": 500, "metric_batch": 32,
+          "tensorboard": False}  # fmt: skip
+  spec = _spec(steps=60, loop=loop)
+
+  def task(pop_id, seeds):
+    tc = dataclasses.asdict(sweep.train_config(spec, "cartpole-swingup", 1, ("none+none+none",), seeds))
+    tc.pop("out_dir")
+    tc.pop("name")
+    return {"pop_id": pop_id, "train_config": tc}
+
+  good, bad = tmp_path / "good", tmp_path / "bad"
+  sweep.run_population(task("bad", (7,)), bad)  # leaves a checkpoint of seeds (7,) in bad/run
+  out = sweep.run_populations([task("good", (0, 1)), task("bad", (8,))], [good, bad])
+  assert isinstance(out[1], ValueError) and "another run" in str(out[1])
+  data, info = out[0]
+  assert len(data) > 0 and info["stopped"] == {}
+  for d in (good, bad):  # both locks were released
+    sweep._DirLock(d / "worker.lock").release()

@@ -40,7 +40,8 @@ COLUMNS: dict[str, tuple[pa.DataType, str]] = {
     pa.float64(),
     "Mean over K evaluation states s_k (actions a_k ~ pi) of Q(s_k, a_k) - the Monte-Carlo soft return "
     "(entropy term included, as the critic's target) from rollouts after (s_k, a_k); Q is the mean of the "
-    "two online critics. trainer/metrics.py's `overestimation`.",
+    "two online critics. trainer/metrics.py's `overestimation`. NaN if the run measured none "
+    "(overest_states = 0).",
   ),
   "overestimation_plain": (
     pa.float64(),

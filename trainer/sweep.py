@@ -94,6 +94,7 @@ _OWNED_FIELDS = ("name", "out_dir", "progress")
 # Loop settings that do not change a run's results (the loop's own list, minus what the sweep owns).
 _FREE_FIELDS = tuple(f for f in _RESUME_FREE if f not in _OWNED_FIELDS)
 _RENAME = {"dormant_critic": "dormant_ratio", "srank_critic": "srank"}
+_OPTIONAL_METRICS = ("overestimation", "overestimation_plain")  # NaN when not measured
 _DROP = ("eval_seconds",)  # wall time: results must be reproducible
 
 
@@ -808,6 +809,8 @@ def result_table(rows: Sequence[dict], pop_id: str) -> pa.Table:
     run = Run(r["task"], r["config"], int(r["replay_ratio"]), int(r["seed"]))
     d.update(suite=suite_of(r["task"]), critic=c, network=n, plasticity=p, run_id=run.run_id, pop_id=pop_id)
     d.setdefault("success", math.nan)
+    for k in _OPTIONAL_METRICS:  # runs with overest_states = 0 measure none
+      d.setdefault(k, math.nan)
     out.append(d)
   out.sort(key=lambda d: (d["run_id"], d["env_steps"]))
   raw = pa.Table.from_pylist(out)
@@ -947,35 +950,42 @@ def run_populations(tasks_: Sequence[dict], directories: Sequence[Path], threads
   """Several populations in one process, co-run with `loop.run_together` (one CUDA stream each).
 
   Returns, per population, (Parquet bytes, info) or the exception that ended it
-  (`StoppedAtDeadline` included). Raises `PopulationBusy` (holding nothing) if any directory is held.
+  (`StoppedAtDeadline` included); one that cannot even be built (e.g. its directory holds another
+  run's checkpoint) gets its exception and the others run. Raises `PopulationBusy` (holding
+  nothing) if any directory is held by another live process.
   """
   from bitterwarp.trainer.loop import run_together
 
-  opened = []
+  out: list = [None] * len(tasks_)
+  opened: dict[int, tuple] = {}
   try:
-    for task, directory in zip(tasks_, directories, strict=True):
-      opened.append(_open_population(task, Path(directory), threads))
+    for k, (task, directory) in enumerate(zip(tasks_, directories, strict=True)):
+      try:
+        opened[k] = _open_population(task, Path(directory), threads)
+      except PopulationBusy:
+        raise
+      except Exception as exc:  # noqa: BLE001 (this population's outcome; the others go on)
+        out[k] = exc
   except BaseException:
-    for lock, _, _ in opened:
+    for lock, _, _ in opened.values():
       lock.release()
     raise
   try:
     deadline = min((t["stop_at"] for t in tasks_ if t.get("stop_at")), default=None)
-    summaries = run_together([tr for _, tr, _ in opened], deadline=deadline)
-    out = []
-    for task, (_, trainer, attempt), summary in zip(tasks_, opened, summaries, strict=True):
+    summaries = run_together([tr for _, tr, _ in opened.values()], deadline=deadline)
+    for (k, (_, trainer, attempt)), summary in zip(opened.items(), summaries, strict=True):
       if isinstance(summary, BaseException):
-        out.append(summary)
+        out[k] = summary
       elif summary["env_steps"] < trainer.cfg.total_steps:
-        out.append(StoppedAtDeadline(f"stopped at env step {summary['env_steps']} (the sweep's deadline)"))
+        out[k] = StoppedAtDeadline(f"stopped at env step {summary['env_steps']} (the sweep's deadline)")
       else:
         try:
-          out.append(_population_result(task, trainer, summary, attempt))
+          out[k] = _population_result(tasks_[k], trainer, summary, attempt)
         except Exception as exc:  # noqa: BLE001 (per population)
-          out.append(exc)
+          out[k] = exc
     return out
   finally:
-    for lock, _, _ in opened:
+    for lock, _, _ in opened.values():
       lock.release()
 
 
