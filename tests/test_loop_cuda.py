@@ -63,3 +63,19 @@ def test_graphs_and_streams_match_eager(tmp_path):
     np.testing.assert_allclose(c.numpy(), a.numpy(), rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(r_graph, r_eager, rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(r_both, r_eager, rtol=1e-4, atol=1e-4)
+
+
+def test_fused_random_bits_equal_torch_ops():
+  """The fused jiterator kernel draws exactly the bits of the torch-op hash, for every stream."""
+  from bitterwarp.trainer import prng
+
+  seeds = torch.tensor([0, 1, 7, 2**33 + 5, 2**40 - 1], device="cuda")
+  counters = torch.tensor([0, 3, 2**32 + 9, 123456789, 2**45 + 1], device="cuda")
+  for stream in prng.Stream:
+    for n in (64, 1030):
+      ref = prng.draw_bits(seeds, stream, counters, n, fused=False)
+      got = prng.draw_bits(seeds, stream, counters, n, fused=True)
+      assert torch.equal(got, ref), (stream, n)
+  z = prng.normal(seeds, prng.Stream.ACT, counters, (256, 6))  # the default path, checked on use
+  assert prng._fused_ok.get("cuda:0") is True
+  assert torch.equal(z.cpu(), prng.normal(seeds.cpu(), prng.Stream.ACT, counters.cpu(), (256, 6)))

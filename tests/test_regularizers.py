@@ -49,8 +49,13 @@ def test_config_names():
 
 @pytest.mark.parametrize(
   "bad, why",
-  [("cdq+ln", "3 parts"), ("cdq+bn+res", "network part 'bn'"), ("tqc+ln+res", "critic part 'tqc'"),
-   ("none+none+dropout", "plasticity part 'dropout'"), ("", "3 parts")],
+  [
+    ("cdq+ln", "3 parts"),
+    ("cdq+bn+res", "network part 'bn'"),
+    ("tqc+ln+res", "critic part 'tqc'"),
+    ("none+none+dropout", "plasticity part 'dropout'"),
+    ("", "3 parts"),
+  ],
 )
 def test_config_rejects(bad, why):
   with pytest.raises(ValueError) as e:
@@ -210,8 +215,18 @@ def test_gpl_beta_moves_with_residual_sign():
   def q_online(o, a):  # agent 0 overestimates (Q above its bootstrap), agent 1 under
     return torch.tensor([5.0, -5.0])[:, None, None].expand(2, 2, 8)
 
-  ctx = targets.CriticContext(q_online, obs, torch.zeros(2, 8, A), z, obs, torch.zeros(2, 8, A), z,
-                              torch.zeros(2, 8), torch.ones(2), 0.99)
+  ctx = targets.CriticContext(
+    q_online,
+    obs,
+    torch.zeros(2, 8, A),
+    z,
+    obs,
+    torch.zeros(2, 8, A),
+    z,
+    torch.zeros(2, 8),
+    torch.ones(2),
+    0.99,
+  )
   before = st["beta"].clone()
   out = rule.after_critic(st, ctx)
   np.testing.assert_allclose(out["gpl_residual"].numpy(), [5.0, -5.0])
@@ -418,3 +433,32 @@ def test_dormant_fraction_reference():
   s = s / (s.mean(-1, keepdims=True) + 1e-9)
   np.testing.assert_allclose(plasticity.dormant_fraction(feat, 0.025).numpy(), (s <= 0.025).mean(-1))
   assert (plasticity.dormant_fraction(feat, 0.025) >= 0.25).all()
+
+
+def test_adam_multi_tensor_step_equals_one_tensor_at_a_time(device):
+  """The `_foreach` step is the per-tensor Adam(W) update, bit for bit, with per-agent bias terms."""
+  P = 3
+  gen = torch.Generator().manual_seed(0)
+  shapes = {"w": (2 * P, 5, 4), "b": (2 * P, 1, 4), "a": (P,)}
+  params = {k: torch.randn(s, generator=gen).to(device) for k, s in shapes.items()}
+  grads = [{k: torch.randn(s, generator=gen).to(device) for k, s in shapes.items()} for _ in range(3)]
+  opt = optim.Adam(1e-2, weight_decay=0.1)
+  st = opt.init(params, P)
+  ref = {k: v.clone() for k, v in params.items()}
+  m = {k: torch.zeros_like(v) for k, v in ref.items()}
+  v2 = {k: torch.zeros_like(v) for k, v in ref.items()}
+  b1p, b2p = torch.ones(P, device=device), torch.ones(P, device=device)
+  opt.reset(st, torch.tensor([False, True, False], device=device))  # agent 1 restarts: no-op at t=0
+  for g in grads:
+    opt.step(params, g, st)
+    b1p, b2p = b1p * 0.9, b2p * 0.999
+    for k in ref:
+      p, gk = ref[k], g[k]
+      m[k].lerp_(gk, 0.1)
+      v2[k].mul_(0.999).addcmul_(gk, gk, value=0.001)
+      p.mul_(1.0 - 1e-2 * 0.1)
+      denom = (v2[k].sqrt() / optim.per_member(torch.sqrt(1.0 - b2p), p)).add_(1e-8)
+      p.sub_(optim.per_member(1e-2 / (1.0 - b1p), p) * m[k] / denom)
+  for k in ref:
+    torch.testing.assert_close(params[k], ref[k], rtol=0, atol=0)
+  assert st.steps.tolist() == [3, 3, 3]

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
+import itertools
 import json
 import statistics
 import sys
@@ -26,6 +28,7 @@ import torch
 import tyro
 
 from bitterwarp.trainer import config as config_lib
+from bitterwarp.trainer import graphs, prng
 from bitterwarp.trainer.replay import Replay
 from bitterwarp.trainer.sac import Learner
 
@@ -57,6 +60,12 @@ class Args:
   baseline: bool = True
   """Also time a plain single-agent SAC (nn.Linear, torch.optim.Adam(capturable=True), one CUDA
   graph), the reference for the P = 1 ratio."""
+  kernels: tuple[str, ...] = ("fused",)
+  """"fused" (the fused random-bits kernel and multi-tensor Adam) and/or "legacy" (torch-op
+  hashing and one-tensor-at-a-time Adam, the same arithmetic): side by side in one run."""
+  groups: tuple[int, ...] = (1,)
+  """Numbers G of config groups of P agents each, updated in one step, each on its own CUDA stream (as the
+  loop runs a mixed population): P x G agents per row."""
   out: str | None = None
   """Write the rows as JSON."""
 
@@ -122,31 +131,45 @@ def _time(run, device, args: Args) -> float:
   return statistics.median(times)
 
 
-def bench_one(args: Args, P: int, precision: str) -> dict:
+def bench_one(args: Args, P: int, precision: str, kernels: str = "fused", groups: int = 1) -> dict:
   device = torch.device(args.device)
   torch.backends.cuda.matmul.allow_tf32 = precision == "tf32"
   torch.backends.cudnn.allow_tf32 = precision == "tf32"
+  prng.use_fused(kernels == "fused")
   cfg = config_lib.parse(args.config)
-  learner = Learner(cfg, args.obs_dim, args.act_dim, device)
-  state = learner.init_state(list(range(P)))
-  replay = Replay(P, 1, args.capacity, args.obs_dim, args.act_dim, seeds=list(range(P)), device=device)
-  _fill(replay, P, args.obs_dim, args.act_dim, device)
+  parts = []
+  for g in range(groups):
+    learner = Learner(cfg, args.obs_dim, args.act_dim, device)
+    for opt in (learner.actor_opt, learner.critic_opt, learner.alpha_opt):
+      opt.multi_tensor = kernels == "fused"
+    seeds = list(range(g * P, (g + 1) * P))
+    replay = Replay(P, 1, args.capacity, args.obs_dim, args.act_dim, seeds=seeds, device=device)
+    _fill(replay, P, args.obs_dim, args.act_dim, device)
+    parts.append((learner, learner.init_state(seeds), replay))
+  streams = graphs.group_streams(device, groups)
   autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
-  def step():
+  def one(learner, state, replay):
     with autocast:
       learner.update(state, replay.sample(args.batch))
 
+  def step():
+    graphs.fork([functools.partial(one, *part) for part in parts], streams)
+
   run, mode, note = _capture(step, device, args.graph)
   dt = _time(run, device, args)
-  flops = update_flops(args.obs_dim, args.act_dim, 256, args.batch) * P
-  finite = bool(torch.isfinite(state.log_alpha).all())
+  prng.use_fused(True)
+  flops = update_flops(args.obs_dim, args.act_dim, 256, args.batch) * P * groups
+  finite = all(bool(torch.isfinite(st.log_alpha).all()) for _, st, _ in parts)
+  P_all = P * groups
   return {
-    "P": P,
+    "P": P_all,
+    "groups": groups,
+    "kernels": kernels,
     "precision": precision,
     "mode": mode,
     "us_per_update": dt * 1e6,
-    "agent_updates_per_s": P / dt,
+    "agent_updates_per_s": P_all / dt,
     "tflops": flops / dt / 1e12,
     "replay_capacity_per_agent": args.capacity,
     "finite": finite,
@@ -247,15 +270,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
   args = tyro.cli(Args, args=argv)
   name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
   rows = []
-  for P in args.pops:
-    for prec in args.precisions:
-      try:
-        rows.append(bench_one(args, P, prec))
-      except Exception as e:
-        rows.append({"P": P, "precision": prec, "mode": "failed", "note": f"{type(e).__name__}: {e}"[:300]})
-      r = rows[-1]
-      print(f"P={P} {prec} {r.get('mode')} {r.get('agent_updates_per_s', float('nan')):.4g} agent-updates/s "
-            f"{r.get('tflops', float('nan')):.3g} TFLOP/s {r.get('note', '')}", flush=True)
+  for P, G, prec, kern in itertools.product(args.pops, args.groups, args.precisions, args.kernels):
+    try:
+      rows.append(bench_one(args, P, prec, kern, G))
+    except Exception as e:
+      note = f"{type(e).__name__}: {e}"[:300]
+      rows.append(
+        {"P": P * G, "groups": G, "precision": prec, "kernels": kern, "mode": "failed", "note": note}
+      )
+    r = rows[-1]
+    print(
+      f"P={r['P']} {prec} {kern} {r.get('mode')} {r.get('agent_updates_per_s', float('nan')):.4g} "
+      f"agent-updates/s {r.get('tflops', float('nan')):.3g} TFLOP/s {r.get('note', '')}",
+      flush=True,
+    )
   if args.baseline:
     for prec in args.precisions:
       try:
@@ -266,16 +294,22 @@ def main(argv: list[str] | None = None) -> list[dict]:
       r = rows[-1]
       us = r.get("us_per_update", float("nan"))
       print(f"baseline {prec} {r.get('mode')} {us:.4g} us/update {r.get('note', '')}", flush=True)
-  print(f"\n{name}, {datetime.date.today()}, config {args.config}, obs {args.obs_dim}, act {args.act_dim}, "
-        f"B {args.batch}: `{' '.join(sys.argv)}`\n")
-  print("| P | precision | mode | µs/update | agent-updates/s | TFLOP/s | replay/agent |")
-  print("|---|---|---|---|---|---|---|")
+  print(
+    f"\n{name}, {datetime.date.today()}, config {args.config}, obs {args.obs_dim}, act {args.act_dim}, "
+    f"B {args.batch}: `{' '.join(sys.argv)}`\n"
+  )
+  print("| P | groups | precision | kernels | mode | µs/update | agent-updates/s | TFLOP/s | replay/agent |")
+  print("|---|---|---|---|---|---|---|---|---|")
   for r in rows:
+    kern = r.get("kernels", "plain")
     if r.get("mode", "").endswith("failed"):
-      print(f"| {r['P']} | {r['precision']} | failed | | | | {r['note']} |")
+      print(f"| {r['P']} | {r.get('groups', 1)} | {r['precision']} | {kern} | failed | | | | {r['note']} |")
       continue
-    print(f"| {r['P']} | {r['precision']} | {r['mode']} | {r['us_per_update']:.0f} | "
-          f"{r['agent_updates_per_s']:.4g} | {r['tflops']:.3g} | {r['replay_capacity_per_agent']} |")
+    print(
+      f"| {r['P']} | {r.get('groups', 1)} | {r['precision']} | {kern} | {r['mode']} | "
+      f"{r['us_per_update']:.0f} | {r['agent_updates_per_s']:.4g} | {r['tflops']:.3g} | "
+      f"{r['replay_capacity_per_agent']} |"
+    )
   if args.out:
     with open(args.out, "w") as f:
       meta = {"device": name, "date": str(datetime.date.today()), "argv": sys.argv}

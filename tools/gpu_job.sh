@@ -41,6 +41,13 @@ if [[ $1 == prep ]]; then
   mkdir -p /tmp/warm
   for t in $MW; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
   part cuda_tests 100 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py | tail -3
+  # Fused random bits + multi-tensor Adam vs the legacy kernels, side by side: hopper-sized nets
+  # (one group of 5, 16 groups of 5 as the study grid runs them) and dog-sized at P = 1.
+  part learner_hop 60 python -m tools.bench_learner --device cuda --pops 5 --groups 1 16 --obs-dim 15 \
+    --act-dim 4 --precisions tf32 --kernels fused legacy --iters 10 --repeats 3 --no-baseline \
+    --out $R/learner_hopper.json | grep "^|"
+  part learner_dog 40 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
+    --kernels fused legacy --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
   C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
   part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
@@ -83,7 +90,7 @@ if [[ $1 == study ]]; then
   fi
   steps=$STEPS; echo "study: $steps env steps per agent"
   sed -e "s/@STEPS@/$steps/" -e "s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
-    docs/study/grid.toml.in > $R/grid.toml
+    ${GRID:-docs/study/grid.toml.in} > $R/grid.toml
   python -m tools.sweep --spec $R/grid.toml --out $out --dry-run | tail -6
   part study $(( DEADLINE - 45 )) python -m tools.sweep --spec $R/grid.toml --out $out --corun ${CORUN:-4} \
     --stop-after $(( $(left) - 75 )) --no-progress

@@ -50,6 +50,18 @@ def per_member(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
   return x.view(-1, *([1] * (t.dim() - 1)))
 
 
+def _members(x: torch.Tensor, ts: list[torch.Tensor]) -> list[torch.Tensor]:
+  """`per_member(x, t)` for every t, with one repeat per member count."""
+  rep: dict[int, torch.Tensor] = {}
+  out = []
+  for t in ts:
+    k = t.shape[0] // x.shape[0]
+    if k not in rep:
+      rep[k] = x.repeat_interleave(k) if k > 1 else x
+    out.append(rep[k].view(-1, *([1] * (t.dim() - 1))))
+  return out
+
+
 class Adam:
   """Adam with optional decoupled weight decay, per agent, in place.
 
@@ -58,13 +70,23 @@ class Adam:
     betas: (beta1, beta2).
     eps: epsilon (added to sqrt(v_hat), as torch does).
     weight_decay: decoupled decay lambda (0: none; the decay op is then not built at all).
+    multi_tensor: step with torch's multi-tensor `_foreach` ops (False: one tensor at a time, the
+      same arithmetic with more launches; kept for `tools.bench_learner --legacy`).
   """
 
-  def __init__(self, lr: float, betas=(0.9, 0.999), eps: float = 1e-8, weight_decay: float = 0.0):
+  def __init__(
+    self,
+    lr: float,
+    betas=(0.9, 0.999),
+    eps: float = 1e-8,
+    weight_decay: float = 0.0,
+    multi_tensor: bool = True,
+  ):
     self.lr, self.b1, self.b2, self.eps = lr, betas[0], betas[1], eps
+    self.multi_tensor = multi_tensor
     self.weight_decay = weight_decay
     factor = 1.0 - lr * weight_decay
-    self._decay = (lambda p: p.mul_(factor)) if weight_decay else (lambda p: None)
+    self._decay = (lambda ps: torch._foreach_mul_(ps, factor)) if weight_decay else (lambda ps: None)
 
   def init(self, params: dict[str, torch.Tensor], P: int) -> AdamState:
     dev = next(iter(params.values())).device
@@ -83,14 +105,30 @@ class Adam:
     st.steps.add_(1)
     step_size = self.lr / (1.0 - st.b1pow)  # [P]
     bc2_sqrt = torch.sqrt(1.0 - st.b2pow)  # [P]
-    for k, p in params.items():
-      g = grads[k]
-      m, v = st.m[k], st.v[k]
-      m.lerp_(g, 1.0 - self.b1)
-      v.mul_(self.b2).addcmul_(g, g, value=1.0 - self.b2)
-      self._decay(p)
-      denom = (v.sqrt() / per_member(bc2_sqrt, p)).add_(self.eps)
-      p.sub_(per_member(step_size, p) * m / denom)
+    if not self.multi_tensor:
+      for k, p in params.items():
+        g, m, v = grads[k], st.m[k], st.v[k]
+        m.lerp_(g, 1.0 - self.b1)
+        v.mul_(self.b2).addcmul_(g, g, value=1.0 - self.b2)
+        self._decay([p])
+        denom = (v.sqrt() / per_member(bc2_sqrt, p)).add_(self.eps)
+        p.sub_(per_member(step_size, p) * m / denom)
+      return
+    keys = list(params)
+    ps, gs = [params[k] for k in keys], [grads[k] for k in keys]
+    ms, vs = [st.m[k] for k in keys], [st.v[k] for k in keys]
+    # The same ops, in the same order, as one tensor at a time (bit-identical), but as torch's
+    # multi-tensor `_foreach` kernels: on CUDA one launch per op for all same-shape-paired lists.
+    torch._foreach_lerp_(ms, gs, 1.0 - self.b1)
+    torch._foreach_mul_(vs, self.b2)
+    torch._foreach_addcmul_(vs, gs, gs, value=1.0 - self.b2)
+    self._decay(ps)
+    denom = torch._foreach_sqrt(vs)
+    torch._foreach_div_(denom, _members(bc2_sqrt, ps))
+    torch._foreach_add_(denom, self.eps)
+    upd = torch._foreach_mul(ms, _members(step_size, ps))
+    torch._foreach_div_(upd, denom)
+    torch._foreach_sub_(ps, upd)
 
   @torch.no_grad()
   def reset(self, st: AdamState, mask: torch.Tensor) -> None:

@@ -8,6 +8,13 @@ int64 with every product kept below 2^63, so it is exact and identical on CPU an
 Streams name what a draw is for (`Stream`); the counter is the agent's own event count for that
 stream (its update count for actor noise, its reset count for initialization, ...).
 
+On CUDA the integer hashing of a draw (`_bits`, with its `key`) runs as one fused elementwise
+kernel (`torch.cuda.jiterator`, compiled by NVRTC on first use) instead of ~170 small int64 ops: an
+update draws twice, and those launches were half of a small population's update. The fused kernel
+computes the same uint32 arithmetic, so its bits equal the torch ops' exactly; the first use on
+each device checks that on the draw itself, and falls back to the torch ops (with a warning) if
+NVRTC is missing or the bits differ.
+
 Bit-exactness across P. PyTorch's CPU kernels run a vectorized body and a scalar tail, and
 transcendental functions (log, cos, exp) may differ in the last ulp between the two. The draws
 below keep every per-agent row a multiple of 64 elements so each row runs the same path whatever
@@ -17,9 +24,13 @@ P is; `lanes` does the same for per-agent scalars.
 from __future__ import annotations
 
 import enum
+import functools
+import logging
 import math
 
 import torch
+
+log = logging.getLogger(__name__)
 
 _MASK32 = 0xFFFFFFFF
 _LANES = 64  # elements per agent row for transcendental ops (>= 2 AVX-512 float vectors)
@@ -74,6 +85,74 @@ def _bits(k: torch.Tensor, n: int) -> torch.Tensor:
   return hash32(k[:, None] ^ hash32(idx * 0x9E3779B9 + 1)[None, :])
 
 
+# lowbias32 as in `hash32`, and `_bits(key(seed, stream, counter), n)` in one kernel: elementwise
+# over (seed [P, 1], counter [P, 1], idx [1, n]), the stream baked in.
+_FUSED_BITS = r"""
+template <typename T> T bw_bits_{stream}(T seed, T counter, T idx) {{
+  auto h = [](unsigned int x) -> unsigned int {{
+    x ^= x >> 16; x *= 0x7feb352du; x ^= x >> 15; x *= 0x846ca68bu; x ^= x >> 16; return x;
+  }};
+  unsigned int k = h(h((unsigned int)seed) ^ h((unsigned int)(seed >> 32)));
+  k = h(k ^ h({stream}u));
+  k = h(k ^ h((unsigned int)counter));
+  k = h(k ^ h((unsigned int)(counter >> 32)));
+  return (T)h(k ^ h((unsigned int)(idx * 0x9E3779B9LL + 1)));
+}}
+"""
+_fused_ok: dict[str, bool] = {}  # device -> fused kernel checked and equal (False: use torch ops)
+
+
+def use_fused(enabled: bool) -> None:
+  """Turns the fused CUDA kernel off (False: torch ops everywhere) or back on (checked on next use)."""
+  _fused_ok.clear()
+  if not enabled:
+    _fused_ok.update({f"cuda:{i}": False for i in range(torch.cuda.device_count())})
+
+
+@functools.cache
+def _fused_fn(stream: int):
+  return torch.cuda.jiterator._create_jit_fn(_FUSED_BITS.format(stream=int(stream)))
+
+
+@functools.cache
+def _index(n: int, device: torch.device) -> torch.Tensor:
+  return torch.arange(n, device=device, dtype=torch.int64)[None, :]
+
+
+def _bits_torch(seed, stream, counter, n):
+  return _bits(key(seed, stream, counter), n)
+
+
+def draw_bits(seed: torch.Tensor, stream: int, counter, n: int, fused: bool | None = None) -> torch.Tensor:
+  """`_bits(key(seed, stream, counter), n)`: [P, n] int64 holding uniform 32-bit integers.
+
+  Args:
+    fused: None picks the fused kernel on CUDA once checked (and never checks inside a CUDA graph
+      capture: a capture before the first eager draw records the torch ops); True forces it.
+  """
+  dev = seed.device
+  if fused is None:
+    ok = _fused_ok.get(str(dev))
+    if dev.type != "cuda" or ok is False or (ok is None and torch.cuda.is_current_stream_capturing()):
+      return _bits_torch(seed, stream, counter, n)
+    if ok is None:
+      ref = _bits_torch(seed, stream, counter, n)
+      try:
+        got = draw_bits(seed, stream, counter, n, fused=True)
+        _fused_ok[str(dev)] = bool(torch.equal(got, ref))
+        why = "its bits differ from the torch ops'"
+      except Exception as e:  # NVRTC missing, ...
+        _fused_ok[str(dev)], why = False, f"{type(e).__name__}: {e}"
+      if not _fused_ok[str(dev)]:
+        log.warning("fused random bits unavailable on %s (%s); using torch ops", dev, why)
+      return ref
+  elif not fused:
+    return _bits_torch(seed, stream, counter, n)
+  seed = seed.to(torch.int64).reshape(-1, 1)
+  counter = torch.as_tensor(counter, dtype=torch.int64, device=dev).reshape(-1, 1).expand_as(seed)
+  return _fused_fn(int(stream))(seed, counter, _index(n, dev))
+
+
 def _padded(n: int) -> int:
   return max(_LANES, -(-n // _LANES) * _LANES)
 
@@ -81,7 +160,7 @@ def _padded(n: int) -> int:
 def uniform(seed: torch.Tensor, stream: int, counter, shape: tuple[int, ...]) -> torch.Tensor:
   """Uniform draws in the open interval (0, 1): [P, *shape] float32, 24 random bits each."""
   n = math.prod(shape)
-  b = _bits(key(seed, stream, counter), _padded(n))[:, :n]
+  b = draw_bits(seed, stream, counter, _padded(n))[:, :n]
   u = ((b >> 8).to(torch.float32) + 0.5) * (1.0 / 16777216.0)
   return u.reshape(seed.shape[0], *shape)
 
@@ -90,7 +169,7 @@ def normal(seed: torch.Tensor, stream: int, counter, shape: tuple[int, ...]) -> 
   """Standard normal draws (Box-Muller): [P, *shape] float32."""
   n = math.prod(shape)
   m = _padded(-(-n // 2))
-  b = _bits(key(seed, stream, counter), 2 * m)
+  b = draw_bits(seed, stream, counter, 2 * m)
   u = ((b >> 8).to(torch.float32) + 0.5) * (1.0 / 16777216.0)
   r = torch.sqrt(-2.0 * torch.log(u[:, :m]))
   t = (2.0 * math.pi) * u[:, m:]
