@@ -84,3 +84,43 @@ def test_trainers_run_together_equal_their_runs_alone(tmp_path, device):
     for x, y in zip(_params(together), _params(alone), strict=True):
       assert torch.equal(x, y)
     assert [r["return"] for r in together.rows] == [r["return"] for r in alone.rows]
+
+
+def _agent(trainer, config, seed):
+  """(actor, critic, log_alpha, beta) of one agent, wherever its group put it."""
+  p = trainer.agent_list.index((config, seed))
+  g = next(i for i, sl in enumerate(trainer.groups) if sl.start <= p < sl.stop)
+  st, j = trainer.population.states[g], p - trainer.groups[g].start
+  ln = trainer.population.learners[g]
+  actor = torch.cat([v.detach()[j].reshape(-1) for v in st.actor.values()])
+  critic = torch.cat([v.detach()[2 * j : 2 * j + 2].reshape(-1) for v in st.critic.values()])
+  return actor, critic, st.log_alpha[j], ln.rule.beta(st.rule)[j]
+
+
+def test_stacked_configs_equal_one_group_per_config(tmp_path):
+  """Configs of one stack key share a learner group; every agent ends bit-identical to its run
+  in a group of its own config: target rules (none, cdq, TOP, GPL), weight decay and the reset
+  and ReDo schedules (scaled so both fire) are per-agent values inside the group."""
+  import dataclasses
+
+  configs = ("none+none+none", "cdq+wd+res", "none+ln+none", "gpl+none+redo", "top+wd+none", "cdq+ln+res")
+  base = dataclasses.replace(_cfg(tmp_path, configs, (3, 4)), schedule_scale=2.5e-4)  # reset/50 steps
+  stacked = Trainer(dataclasses.replace(base, out_dir=str(tmp_path / "stacked")))
+  apart = Trainer(dataclasses.replace(base, out_dir=str(tmp_path / "apart"), stack_configs=False))
+  assert len(stacked.groups) == 2 and len(apart.groups) == 6  # plain-net and LayerNorm groups
+  assert [c for c, _ in stacked.agent_list[::2]] == [configs[i] for i in (0, 1, 3, 4, 2, 5)]
+  stacked.run()
+  apart.run()
+  resets = [st.resets.tolist() for st in stacked.population.states]
+  assert resets[0] == [0, 0, 1, 1, 0, 0, 0, 0] and stacked.population.states[0].redos.tolist()[4:6] == [3, 3]
+  for c in configs:
+    for s in (3, 4):
+      for a, b in zip(_agent(stacked, c, s), _agent(apart, c, s), strict=True):
+        assert torch.equal(a, b), (c, s)
+  key = lambda r: (r["config"], r["seed"], r["eval_index"])  # noqa: E731
+  rows_s, rows_a = sorted(stacked.rows, key=key), sorted(apart.rows, key=key)
+  assert len(rows_s) == len(rows_a) == 6 * 2 * 2
+  for rs, ra in zip(rows_s, rows_a, strict=True):
+    for k in ("return", "env_steps", "updates", "critic_loss", "overestimation", "dormant_critic"):
+      if k in rs:
+        assert rs[k] == ra[k] or (rs[k] != rs[k] and ra[k] != ra[k]), (key(rs), k, rs[k], ra[k])

@@ -35,23 +35,36 @@ MW="mw-reach mw-push mw-hammer mw-sweep mw-coffee-push mw-stick-pull mw-hand-ins
 TRAIN="--device cuda --no-progress --no-tensorboard --eval-episodes 2 --overest-states 1 \
   --overest-rollouts 2 --random-steps 1000 --log-interval 500 --checkpoint-interval 1000000"
 
+C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
+
 if [[ $1 == prep ]]; then
   # MetaWorld's kernels are not in the staged cache: compile them in the background, one process
   # per task, in sessions of their own (setsid) so they go on compiling between calls.
   mkdir -p /tmp/warm
-  for t in $MW; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
+  for t in ${WARM:-$MW}; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
   part cuda_tests 100 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py | tail -3
   # Fused random bits + multi-tensor Adam vs the legacy kernels, side by side: hopper-sized nets
-  # (one group of 5, 16 groups of 5 as the study grid runs them) and dog-sized at P = 1.
-  part learner_hop 60 python -m tools.bench_learner --device cuda --pops 5 --groups 1 16 --obs-dim 15 \
+  # (one group of 5, 16 groups of 5 as the unstacked grid runs them, one stacked group of 40) and
+  # dog-sized at P = 1 with the single-agent baseline.
+  part learner_hop 70 python -m tools.bench_learner --device cuda --pops 5 --groups 1 16 --obs-dim 15 \
     --act-dim 4 --precisions tf32 --kernels fused legacy --iters 10 --repeats 3 --no-baseline \
     --out $R/learner_hopper.json | grep "^|"
+  part learner_hop40 30 python -m tools.bench_learner --device cuda --pops 40 --obs-dim 15 --act-dim 4 \
+    --precisions tf32 --iters 10 --repeats 3 --no-baseline --out $R/learner_hopper40.json | grep "^|"
   part learner_dog 40 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
     --kernels fused legacy --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
-  C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
+  # The training probe, 16 configs x 5 seeds on hopper-hop: stacked (5 groups) and not (16).
   part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
+  part probe_p80_rr2_unstacked 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+    --total-steps 2000 --eval-interval 2000 --name p80u --no-stack-configs $TRAIN | grep "^done" \
+    | tee $R/probe_unstacked.txt
   cp /tmp/probe.txt $R/
+  # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
+  part profile_dog 40 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
+    --out $R/profile_dog-run.json | tail -22 | tee $R/profile_dog.log
+  part stress_dog_trot 60 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
+    --out $R/stress_dog_trot.json | tail -4
 fi
 
 if [[ $1 == bench ]]; then
@@ -59,7 +72,6 @@ if [[ $1 == bench ]]; then
     --steps 10 --repeats 2 --warmup 2 --out $R/bench_dmc.json | grep "^|" | tee $R/bench.log | tail -16
   part learner 40 python -m tools.bench_learner --device cuda --pops 1 10 64 640 --precisions tf32 bf16 \
     --iters 10 --repeats 3 --out $R/learner.json | tail -14
-  C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
   part probe_p80_rr16 35 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --replay-ratio 16 --total-steps 1200 --eval-interval 1200 --name p80r16 $TRAIN | grep "^done"
   for t in hopper-hop dog-run; do
@@ -81,22 +93,21 @@ if [[ $1 == study ]]; then
   # checkpoint at the deadline and resume on the next call while the machine stays warm. The
   # ledger, the results and every population's rows so far come back through $OUT, so a machine
   # lost between calls costs only the steps since the last call.
-  out=/tmp/study
+  name=${NAME:-study}; out=/tmp/$name  # NAME, GRID: another grid (docs/study/curves_*.toml.in)
   if [[ -z $STEPS ]]; then  # size the grid from the probe (this machine's bench call, else now)
-    C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
     [[ -s /tmp/probe.txt ]] || python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
       --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
     STEPS=$(python3 tools/study_steps.py /tmp/probe.txt $(left) ${CORUN:-4})
   fi
   steps=$STEPS; echo "study: $steps env steps per agent"
   sed -e "s/@STEPS@/$steps/" -e "s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
-    ${GRID:-docs/study/grid.toml.in} > $R/grid.toml
-  python -m tools.sweep --spec $R/grid.toml --out $out --dry-run | tail -6
-  part study $(( DEADLINE - 45 )) python -m tools.sweep --spec $R/grid.toml --out $out --corun ${CORUN:-4} \
+    ${GRID:-docs/study/grid.toml.in} > $R/$name.toml
+  python -m tools.sweep --spec $R/$name.toml --out $out --dry-run | tail -6
+  part study $(( DEADLINE - 45 )) python -m tools.sweep --spec $R/$name.toml --out $out --corun ${CORUN:-4} \
     --stop-after $(( $(left) - 75 )) --no-progress
-  python -m tools.sweep --spec $R/grid.toml --out $out --status | tail -8
+  python -m tools.sweep --spec $R/$name.toml --out $out --status | tail -8
   (cd $out && tar -cf - ledger.sqlite results pops/*/attempts.jsonl pops/*/worker.log pops/*/run/metrics.parquet \
-    2>/dev/null | xz -T0 -3 > $OUT/study.tar.xz); ls -la $OUT
+    2>/dev/null | xz -T0 -3 > $OUT/$name.tar.xz); ls -la $OUT
 fi
 
 if [[ $1 == mw ]]; then  # the kernels compiled here that the staged cache lacked, for next time

@@ -39,7 +39,17 @@ _CHUNK = 16 << 20
 _NDARRAY = "__bitterwarp_ndarray__"
 _NPSCALAR = "__bitterwarp_npscalar__"
 _LEAVES = (
-  torch.Tensor, bool, int, float, complex, str, bytes, type(None), torch.dtype, torch.device, torch.Size
+  torch.Tensor,
+  bool,
+  int,
+  float,
+  complex,
+  str,
+  bytes,
+  type(None),
+  torch.dtype,
+  torch.device,
+  torch.Size,
 )
 
 

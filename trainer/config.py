@@ -268,8 +268,7 @@ class AgentConfig:
 def all_config_names() -> list[str]:
   """The study's 80 names, in a stable order: the 64 of the 4 x 4 x 4 grid, then the 16 ReDo."""
   grid = [
-    f"{c}+{n}+{p}"
-    for c, n, p in itertools.product(CRITIC_CHOICES, NETWORK_CHOICES, PLASTICITY_CHOICES[:4])
+    f"{c}+{n}+{p}" for c, n, p in itertools.product(CRITIC_CHOICES, NETWORK_CHOICES, PLASTICITY_CHOICES[:4])
   ]
   redo = [f"{c}+{n}+redo" for c, n in itertools.product(CRITIC_CHOICES, NETWORK_CHOICES)]
   return grid + redo
@@ -328,6 +327,20 @@ def scale_schedules(cfg: AgentConfig, factor: float) -> AgentConfig:
   reset = dataclasses.replace(p.reset, interval=max(round(p.reset.interval * factor), 1))
   redo = dataclasses.replace(p.redo, interval=max(round(p.redo.interval * factor), 1))
   return dataclasses.replace(cfg, plasticity=dataclasses.replace(p, reset=reset, redo=redo))
+
+
+def stack_key(cfg: AgentConfig) -> tuple:
+  """What agents must share to be stacked in one learner group (`sac.Learner` with several configs).
+
+  They share the SAC hyperparameters, the network builder (LayerNorm, spectral norm, CReLU) and the
+  gradient step (plain or SAM): those decide the tensors' shapes and the update's ops. The
+  critic-target rule, the weight decay and the reset / ReDo schedule are per-agent values (a beta,
+  a decay factor, a mask) and may differ within a group.
+  """
+  n, p = cfg.network, cfg.plasticity
+  net = n.kind if n.kind in ("ln", "sn") else "plain"
+  step = p.kind if p.kind in ("crelu", "sam") else "plain"
+  return (cfg.sac, net, n.ln_eps, n.sn_power_iterations, step, p.sam if p.kind == "sam" else None)
 
 
 def parse_many(names: list[str] | str) -> list[AgentConfig]:

@@ -3,11 +3,17 @@
     cfg = TrainConfig(task="hopper-hop", configs=("none+none+none", "cdq+ln+res"), seeds=(0, 1, 2))
     summary = Trainer(cfg).run()          # resumes from the newest valid checkpoint in out_dir
 
-Agents. Agent p = (config c, seed s) with p = c * len(seeds) + s (config-major), so each config's
-agents are one contiguous group of the `Population`, one stacked `SACState`. An agent's learner
-and replay streams are keyed by its seed alone, so agents of different configs with the same seed
-share their random numbers (the same initial weights where the architectures match). Training
-world w's episodes are keyed by (env_seed, w), so they depend on the agent's position p.
+Agents and groups. Configs that share a network builder and gradient step (`config.stack_key`:
+e.g. none+none+none, cdq+none+res and gpl+wd+redo) are stacked into one group of the
+`Population`, one `SACState` whose critic-target rule, weight decay and schedules are per-agent
+values (`stack_configs`; off, each config is a group of its own). A group's update costs about as
+much for 40 agents as for 5, so the 16-config study grid runs as 5 groups, not 16. Agents are
+ordered group by group, config-major within a group (configs in the order given, each with every
+seed): `agent_list`. An agent computes exactly what it would in a group of its own config. Its
+learner and replay streams are keyed by its seed alone, so agents of different configs with the
+same seed share their random numbers (the same initial weights where the architectures match), and
+so are its training worlds' episodes (env_seed, seed, world of the agent): an agent sees the same
+episodes alone or in any population.
 
 Worlds, agent-major. Training: one `World` of P * E worlds, agent p owning worlds [p E, (p + 1) E).
 Validation: one world per agent, stepped with the behaviour policy (uniform random during the
@@ -187,6 +193,9 @@ class TrainConfig:
   """On CUDA, replay the iteration's parts (acting, storing, each update) as CUDA graphs."""
   concurrent_groups: bool = True
   """On CUDA, run each config group's update and acting on its own stream (they overlap)."""
+  stack_configs: bool = True
+  """Stack configs of one `config.stack_key` into one learner group (same results per agent, far
+  fewer kernel launches); False: one group per config."""
   tensorboard: bool = True
   """Write TensorBoard scalars to out_dir/tb."""
 
@@ -237,7 +246,7 @@ class TrainConfig:
     return Path(self.out_dir) if self.out_dir else Path("runs") / self.name
 
   def agents(self) -> list[tuple[str, int]]:
-    """(config, seed) of every agent, in agent order (config-major)."""
+    """(config, seed) of every agent, config-major (`Trainer.agent_list` orders them by group)."""
     return [(c, s) for c in self.configs for s in self.seeds]
 
   def departures(self) -> list[str]:
@@ -346,16 +355,24 @@ class Trainer:
     self.task = tasks.make(cfg.task)
     spec = self.task.spec
     self.obs_dim, self.act_dim = spec.obs_dim, spec.act_dim
-    self.agent_list = cfg.agents()
     S, E = len(cfg.seeds), cfg.worlds_per_agent
-    self.P = P = len(self.agent_list)
     self.E = E
-    self.groups = [slice(g * S, (g + 1) * S) for g in range(len(cfg.configs))]
     sac_cfg = cfg.sac_config()
+    cfgs = [config.scale_schedules(config.parse(c, sac_cfg), cfg.schedule_scale) for c in cfg.configs]
+    stacks: dict = {}  # group key -> config indices, groups in order of first appearance
+    for i, c in enumerate(cfgs):
+      stacks.setdefault(config.stack_key(c) if cfg.stack_configs else i, []).append(i)
+    self.agent_list = [(cfg.configs[i], s) for idx in stacks.values() for i in idx for s in cfg.seeds]
+    self.P = P = len(self.agent_list)
+    sizes = [len(idx) * S for idx in stacks.values()]
+    starts = np.cumsum([0, *sizes]).tolist()
+    self.groups = [slice(a, b) for a, b in zip(starts[:-1], starts[1:], strict=True)]
     self.population = Population(
       [
-        (config.scale_schedules(config.parse(c, sac_cfg), cfg.schedule_scale), list(cfg.seeds))
-        for c in cfg.configs
+        (cfgs[idx[0]], list(cfg.seeds))
+        if len(idx) == 1
+        else ([(cfgs[i], S) for i in idx], list(cfg.seeds) * len(idx))
+        for idx in stacks.values()
       ],
       self.obs_dim,
       self.act_dim,

@@ -18,6 +18,7 @@ and for every P) rather than pow.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import torch
 
@@ -69,7 +70,9 @@ class Adam:
     lr: learning rate.
     betas: (beta1, beta2).
     eps: epsilon (added to sqrt(v_hat), as torch does).
-    weight_decay: decoupled decay lambda (0: none; the decay op is then not built at all).
+    weight_decay: decoupled decay lambda (0: none; the decay op is then not built at all), or one
+      lambda per agent (a stacked group of configs with and without WD): p <- p * (1 - lr lambda_p),
+      a factor of exactly 1 where lambda_p = 0.
     multi_tensor: step with torch's multi-tensor `_foreach` ops (False: one tensor at a time, the
       same arithmetic with more launches; kept for `tools.bench_learner --legacy`).
   """
@@ -79,17 +82,29 @@ class Adam:
     lr: float,
     betas=(0.9, 0.999),
     eps: float = 1e-8,
-    weight_decay: float = 0.0,
+    weight_decay: float | Sequence[float] = 0.0,
     multi_tensor: bool = True,
   ):
     self.lr, self.b1, self.b2, self.eps = lr, betas[0], betas[1], eps
     self.multi_tensor = multi_tensor
+    per_agent = [float(w) for w in weight_decay] if isinstance(weight_decay, Sequence) else None
+    if per_agent is not None and len(set(per_agent)) == 1:
+      weight_decay, per_agent = per_agent[0], None
     self.weight_decay = weight_decay
-    factor = 1.0 - lr * weight_decay
-    self._decay = (lambda ps: torch._foreach_mul_(ps, factor)) if weight_decay else (lambda ps: None)
+    self._factors = {}  # per-agent decay factors [P], one copy per device (made in `init`)
+    if per_agent is not None:
+      self._per_agent = [1.0 - lr * w for w in per_agent]
+      self._decay = lambda ps: torch._foreach_mul_(ps, _members(self._factors[ps[0].device], ps))
+    else:
+      factor = 1.0 - lr * weight_decay
+      self._decay = (lambda ps: torch._foreach_mul_(ps, factor)) if weight_decay else (lambda ps: None)
 
   def init(self, params: dict[str, torch.Tensor], P: int) -> AdamState:
     dev = next(iter(params.values())).device
+    if hasattr(self, "_per_agent"):
+      if len(self._per_agent) != P:
+        raise ValueError(f"{len(self._per_agent)} per-agent weight decays for {P} agents")
+      self._factors.setdefault(dev, torch.tensor(self._per_agent, dtype=torch.float32, device=dev))
     return AdamState(
       m={k: torch.zeros_like(p) for k, p in params.items()},
       v={k: torch.zeros_like(p) for k, p in params.items()},

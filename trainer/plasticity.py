@@ -6,6 +6,8 @@ The other two plasticity choices act at other hook points: CReLU in the network 
 A schedule is host-side arithmetic on the update count (the loop knows it without a device sync):
 `due(n_updates)` says whether to call `apply(learner, state, batch, mask)` after update number
 n_updates. `apply` changes only the agents where mask [P] is true (all by default).
+`run(learner, state, batch, n_updates)` does both; `Mixed` runs the schedules of a stacked group,
+each on its own agents' mask.
 
 Intervals are converted to updates once, at construction: a reset interval in environment steps
 becomes interval * replay_ratio updates (an agent's env steps advance by 1 per replay_ratio
@@ -30,6 +32,13 @@ class NoSchedule:
   def apply(self, learner, state, batch=None, mask=None) -> dict[str, torch.Tensor]:
     return {}
 
+  def run(self, learner, state, batch, n_updates: int) -> dict[str, torch.Tensor]:
+    """`apply` if due after update number n_updates (else nothing)."""
+    return self.apply(learner, state, batch) if self.due(n_updates) else {}
+
+  def signature(self) -> tuple:
+    return (type(self).__name__, self.interval_updates, getattr(self, "tau", None))
+
 
 class FullReset(NoSchedule):
   """Full-parameter resets (see `config.ResetConfig`)."""
@@ -53,6 +62,61 @@ class Redo(FullReset):
 
   def apply(self, learner, state, batch=None, mask=None):
     return learner.recycle_dormant(state, batch["obs"], batch["action"], self.tau, mask)
+
+
+class Mixed(NoSchedule):
+  """The schedules of a stacked group: each applies, when due, to its own agents only.
+
+  Args:
+    parts: (schedule, agent mask [P] bool) pairs; agents with no schedule are in no mask.
+  """
+
+  def __init__(self, parts):
+    self.parts = list(parts)
+    self.interval_updates = min((s.interval_updates for s, _ in self.parts), default=0)
+
+  def due(self, n_updates: int) -> bool:
+    return any(s.due(n_updates) for s, _ in self.parts)
+
+  def apply(self, learner, state, batch=None, mask=None):
+    return self._apply(learner, state, batch, mask, lambda s: True)
+
+  def run(self, learner, state, batch, n_updates: int):
+    return self._apply(learner, state, batch, None, lambda s: s.due(n_updates))
+
+  def _apply(self, learner, state, batch, mask, due):
+    out = {}
+    for s, m in self.parts:
+      if due(s):
+        for k, v in s.apply(learner, state, batch, m if mask is None else m & mask).items():
+          out[k] = out[k] + v if k in out else v  # the parts' masks are disjoint
+    return out
+
+
+def build_mixed(cfgs: list[tuple[AgentConfig, int]], device):
+  """One schedule for a stacked group of (config, number of agents) parts in agent order.
+
+  Parts with the same schedule (kind and interval) share one mask; a single schedule covering every
+  agent is returned as is.
+  """
+  P = sum(n for _, n in cfgs)
+  masks: dict[tuple, tuple] = {}
+  start = 0
+  for cfg, n in cfgs:
+    s = build(cfg)
+    if not isinstance(s, FullReset):
+      start += n
+      continue
+    _, m = masks.setdefault(s.signature(), (s, torch.zeros(P, dtype=torch.bool)))
+    m[start : start + n] = True
+    start += n
+  if not masks:
+    return NoSchedule()
+  if len(masks) == 1:
+    s, m = next(iter(masks.values()))
+    if bool(m.all()):
+      return s
+  return Mixed([(s, m.to(device)) for s, m in masks.values()])
 
 
 def build(cfg: AgentConfig):

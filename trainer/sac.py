@@ -40,6 +40,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
+from bitterwarp.trainer import config as config_lib
 from bitterwarp.trainer import graphs, plasticity, prng, targets
 from bitterwarp.trainer.config import AgentConfig, parse
 from bitterwarp.trainer.nets import MLPSpec, StackedMLP, expand_members
@@ -91,16 +92,27 @@ class SACState:
 
 
 class Learner:
-  """SAC for a group of agents sharing one configuration.
+  """SAC for a group of agents: one configuration, or several stacked (`config.stack_key`).
 
   Args:
-    cfg: the agents' configuration (`config.parse(name)`).
+    cfg: the agents' configuration (`config.parse(name)`; any number of agents), or a stacked
+      group: (configuration, number of agents) parts in agent order, all of one `stack_key`.
+      Their critic-target rules, weight decays and schedules become per-agent values
+      (`targets.build_mixed`, per-agent `Adam` decay, `plasticity.build_mixed`); each agent
+      computes exactly what it would in a group of its own config.
     obs_dim: observation size O.
     act_dim: action size A (actions in [-1, 1]).
     device: torch device of every tensor.
   """
 
-  def __init__(self, cfg: AgentConfig, obs_dim: int, act_dim: int, device: str | torch.device = "cpu"):
+  def __init__(self, cfg, obs_dim: int, act_dim: int, device: str | torch.device = "cpu"):
+    parts = [(cfg, None)] if isinstance(cfg, AgentConfig) else [(c, int(n)) for c, n in cfg]
+    keys = {config_lib.stack_key(c) for c, _ in parts}
+    if len(keys) != 1:
+      names = ", ".join(c.name for c, _ in parts)
+      raise ValueError(f"configs {names} cannot share one learner group: they differ in {_differ(parts)}")
+    cfg = parts[0][0]
+    self.parts = parts
     self.cfg, self.obs_dim, self.act_dim, self.device = cfg, obs_dim, act_dim, torch.device(device)
     s, net, plast = cfg.sac, cfg.network, cfg.plasticity
     crelu = plast.kind == "crelu"
@@ -119,22 +131,38 @@ class Learner:
         ln_eps=net.ln_eps,
       )
     )
-    wd = net.weight_decay if net.kind == "wd" else 0.0
+
+    def wd(c):
+      return c.network.weight_decay if c.network.kind == "wd" else 0.0
+
+    if len(parts) == 1:
+      decay = wd(cfg)
+      self.rule = targets.build(cfg.critic)
+      self.schedule = plasticity.build(cfg)
+    else:
+      decay = [wd(c) for c, n in parts for _ in range(n)]
+      self.rule = targets.build_mixed([(c.critic, n) for c, n in parts])
+      self.schedule = plasticity.build_mixed(parts, self.device)
     self.actor_opt = Adam(s.lr, s.adam_betas, s.adam_eps)
-    self.critic_opt = Adam(s.lr, s.adam_betas, s.adam_eps, weight_decay=wd)
+    self.critic_opt = Adam(s.lr, s.adam_betas, s.adam_eps, weight_decay=decay)
     self.alpha_opt = Adam(s.lr, s.adam_betas, s.adam_eps)
     self.grad_step = SamStep(plast.sam.rho) if plast.kind == "sam" else GradStep()
-    self.rule = targets.build(cfg.critic)
-    self.schedule = plasticity.build(cfg)
     self.target_entropy = s.target_entropy(act_dim)
     self._log_std_lo, self._log_std_hi = s.log_std_bounds
+
+  @property
+  def n_agents(self) -> int | None:
+    """Agents of a stacked group (None: a single config, any number)."""
+    return None if self.parts[0][1] is None else sum(n for _, n in self.parts)
 
   # -- state --------------------------------------------------------------------------------
 
   def init_state(self, seeds: Sequence[int] | torch.Tensor) -> SACState:
-    """Fresh agents, one per seed."""
+    """Fresh agents, one per seed (a stacked group: one per agent, in agent order)."""
     seeds = torch.as_tensor(seeds, dtype=torch.int64, device=self.device).reshape(-1)
     P = seeds.shape[0]
+    if self.n_agents is not None and P != self.n_agents:
+      raise ValueError(f"{P} seeds for a stacked group of {self.n_agents} agents")
     zero = torch.zeros(P, dtype=torch.int64, device=self.device)
     actor = self.actor_net.init(seeds, zero)
     critic = self.critic_net.init(seeds, zero)
@@ -346,11 +374,25 @@ class Learner:
     return out
 
 
+def _differ(parts) -> str:
+  names = (
+    "SAC settings",
+    "network builder",
+    "LayerNorm eps",
+    "SN iterations",
+    "activation / gradient step",
+    "SAM settings",
+  )
+  keys = [config_lib.stack_key(c) for c, _ in parts]
+  return ", ".join(n for i, n in enumerate(names) if len({k[i] for k in keys}) > 1)
+
+
 class Population:
-  """Agents of several configurations: one `Learner` and `SACState` per configuration (a group).
+  """Agents of several configurations: one `Learner` and `SACState` per group.
 
   Args:
-    groups: (config name or AgentConfig, seeds) per group.
+    groups: (config, seeds) per group; config is a name, an AgentConfig, or a stacked group's
+      list of (name or AgentConfig, number of agents) parts (`Learner`), seeds then one per agent.
     obs_dim: observation size.
     act_dim: action size.
     device: torch device.
@@ -359,7 +401,10 @@ class Population:
   def __init__(self, groups, obs_dim: int, act_dim: int, device="cpu"):
     self.learners, self.states = [], []
     for cfg, seeds in groups:
-      cfg = parse(cfg) if isinstance(cfg, str) else cfg
+      if isinstance(cfg, str):
+        cfg = parse(cfg)
+      elif not isinstance(cfg, AgentConfig):
+        cfg = [(parse(c) if isinstance(c, str) else c, n) for c, n in cfg]
       learner = Learner(cfg, obs_dim, act_dim, device)
       self.learners.append(learner)
       self.states.append(learner.init_state(seeds))
@@ -377,7 +422,7 @@ class Population:
 
   def after_update(self, n_updates: int, batches) -> list[dict[str, torch.Tensor]]:
     """Runs the schedules due after update number n_updates (resets, ReDo)."""
-    out = []
-    for ln, st, b in zip(self.learners, self.states, batches, strict=True):
-      out.append(ln.schedule.apply(ln, st, b) if ln.schedule.due(n_updates) else {})
-    return out
+    return [
+      ln.schedule.run(ln, st, b, n_updates)
+      for ln, st, b in zip(self.learners, self.states, batches, strict=True)
+    ]

@@ -164,13 +164,85 @@ class Gpl(FixedBeta):
 
   @torch.no_grad()
   def after_critic(self, st, ctx: CriticContext) -> dict[str, torch.Tensor]:
+    delta = self.residual(ctx)
+    self.step(st, delta)
+    return {"gpl_residual": delta}
+
+  @staticmethod
+  @torch.no_grad()
+  def residual(ctx: CriticContext) -> torch.Tensor:
+    """The estimated approximation error per agent [P], from the online critics after their step."""
     q_sa = ctx.q_online(ctx.obs, ctx.action).mean(dim=1)
     q_next = ctx.q_online(ctx.next_obs, ctx.next_action).mean(dim=1)
     boot = ctx.reward + ctx.gamma * ctx.not_done * (q_next - ctx.alpha[:, None] * ctx.next_logp)
-    delta = (q_sa - boot).mean(dim=1)  # [P]
+    return (q_sa - boot).mean(dim=1)
+
+  def step(self, st, delta: torch.Tensor) -> None:
     # Loss -beta * delta: its gradient in beta is -delta.
     self.opt.step({"beta": st["beta"]}, {"beta": -delta}, st["opt"])
-    return {"gpl_residual": delta}
+
+
+class Mixed:
+  """Several rules side by side in one stacked group: rule i owns agents [a_i, a_i + n_i).
+
+  Each rule keeps its own state for its own agents; `beta` concatenates theirs. GPL's residual
+  needs the whole group's online critics, so it is computed for the group and each GPL part steps
+  on its own agents' rows (every op is per agent: an agent's numbers are those it gets alone).
+
+  Args:
+    parts: (rule, number of agents) in agent order.
+  """
+
+  def __init__(self, parts):
+    self.parts = [(rule, int(n)) for rule, n in parts]
+    starts = [0]
+    for _, n in self.parts:
+      starts.append(starts[-1] + n)
+    self.slices = [slice(a, b) for a, b in zip(starts[:-1], starts[1:], strict=True)]
+
+  def _each(self, st):
+    return zip(self.parts, self.slices, (st[str(i)] for i in range(len(self.parts))), strict=True)
+
+  def init_state(self, seeds: torch.Tensor) -> dict:
+    if seeds.shape[0] != self.slices[-1].stop:
+      raise ValueError(f"{seeds.shape[0]} seeds for a mixed rule of {self.slices[-1].stop} agents")
+    pairs = enumerate(zip(self.parts, self.slices, strict=True))
+    return {str(i): rule.init_state(seeds[sl]) for i, ((rule, _), sl) in pairs}
+
+  def beta(self, st) -> torch.Tensor:
+    return torch.cat([rule.beta(s) for (rule, _), _, s in self._each(st)])
+
+  @torch.no_grad()
+  def after_critic(self, st, ctx: CriticContext) -> dict[str, torch.Tensor]:
+    out = {}
+    for (rule, _), sl, s in self._each(st):
+      if isinstance(rule, Gpl):
+        delta = rule.residual(ctx)
+        rule.step(s, delta[sl])
+        mine = torch.zeros_like(delta)
+        mine[sl] = delta[sl]  # 0 for the agents of other rules
+        out["gpl_residual"] = out["gpl_residual"] + mine if "gpl_residual" in out else mine
+    return out
+
+  def observe_returns(self, st, returns: torch.Tensor, mask: torch.Tensor) -> None:
+    for (rule, _), sl, s in self._each(st):
+      rule.observe_returns(s, returns[sl], mask[sl])
+
+
+def build_mixed(cfgs: list[tuple[CriticTargetConfig, int]]):
+  """One rule for a stacked group of (critic config, number of agents) parts in agent order.
+
+  A single part gets its plain rule; consecutive parts with the same fixed beta are merged.
+  """
+  merged: list[list] = []
+  for cfg, n in cfgs:
+    if merged and cfg.kind in ("none", "cdq") and merged[-1][0] == cfg:
+      merged[-1][1] += n
+    else:
+      merged.append([cfg, n])
+  if len(merged) == 1:
+    return build(merged[0][0])
+  return Mixed([(build(cfg), n) for cfg, n in merged])
 
 
 def build(cfg: CriticTargetConfig):
