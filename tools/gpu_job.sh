@@ -44,19 +44,17 @@ if [[ $1 == prep ]]; then
   for t in ${WARM:-$MW}; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
   part cuda_tests 100 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py | tail -3
   # Fused random bits + multi-tensor Adam vs the legacy kernels, side by side: hopper-sized nets
-  # (one group of 5, 16 groups of 5 as the unstacked grid runs them, one stacked group of 40) and
-  # dog-sized at P = 1 with the single-agent baseline.
+  # (one group of 5, 16 groups of 5 as the unstacked grid runs them) and dog-sized at P = 1 with
+  # the single-agent baseline.
   part learner_hop 70 python -m tools.bench_learner --device cuda --pops 5 --groups 1 16 --obs-dim 15 \
     --act-dim 4 --precisions tf32 --kernels fused legacy --iters 10 --repeats 3 --no-baseline \
     --out $R/learner_hopper.json | grep "^|"
-  part learner_hop40 30 python -m tools.bench_learner --device cuda --pops 40 --obs-dim 15 --act-dim 4 \
-    --precisions tf32 --iters 10 --repeats 3 --no-baseline --out $R/learner_hopper40.json | grep "^|"
   part learner_dog 40 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
     --kernels fused legacy --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
   # The training probe, 16 configs x 5 seeds on hopper-hop: stacked (5 groups) and not (16).
   part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
-  part probe_p80_rr2_unstacked 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+  part probe_p80_rr2_unstacked 40 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2000 --eval-interval 2000 --name p80u --no-stack-configs $TRAIN | grep "^done" \
     | tee $R/probe_unstacked.txt
   cp /tmp/probe.txt $R/
@@ -114,5 +112,5 @@ if [[ $1 == mw ]]; then  # the kernels compiled here that the staged cache lacke
   (cd ~/.cache && find warp -type f -newer /tmp/job_start | tar -cf - -T - | xz -T0 -6 \
     | split -b 15m -d - $OUT/warpcache-new.tar.xz.)
 fi
-tar -C $OUT -cJf $OUT/results.tar.xz res && rm -rf $R
+tar -C $OUT -cJf $OUT/results_$1.tar.xz res && rm -rf $R  # one per mode: modes can share a call
 echo "[t=$(( $(date +%s) - T0 ))s] done"; ls -la $OUT
