@@ -58,6 +58,10 @@ if [[ $1 == prep ]]; then
     --total-steps 2000 --eval-interval 2000 --name p80u --no-stack-configs $TRAIN | grep "^done" \
     | tee $R/probe_unstacked.txt
   cp /tmp/probe.txt $R/
+  # The learner issue's latency goal: 10 seeds x 1M steps of hopper-hop at RR 2 (one config).
+  part probe_p10 30 python -m tools.train --task hopper-hop --configs none+none+none \
+    --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 4000 --eval-interval 4000 --name p10 $TRAIN \
+    | grep "^done" | tee $R/probe_p10.txt
   # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
   part profile_dog 40 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
     --out $R/profile_dog-run.json | tail -22 | tee $R/profile_dog.log
