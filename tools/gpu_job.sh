@@ -43,6 +43,11 @@ if [[ $1 == prep ]]; then
   mkdir -p /tmp/warm
   for t in ${WARM:-$MW}; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
   part cuda_tests 100 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py | tail -3
+  # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
+  part profile_dog 40 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
+    --out $R/profile_dog-run.json | tail -22 | tee $R/profile_dog.log
+  part stress_dog_trot 60 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
+    --out $R/stress_dog_trot.json | tail -4
   # Fused random bits + multi-tensor Adam vs the legacy kernels, side by side: hopper-sized nets
   # (one group of 5, 16 groups of 5 as the unstacked grid runs them) and dog-sized at P = 1 with
   # the single-agent baseline.
@@ -62,11 +67,6 @@ if [[ $1 == prep ]]; then
   part probe_p10 30 python -m tools.train --task hopper-hop --configs none+none+none \
     --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 4000 --eval-interval 4000 --name p10 $TRAIN \
     | grep "^done" | tee $R/probe_p10.txt
-  # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
-  part profile_dog 40 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
-    --out $R/profile_dog-run.json | tail -22 | tee $R/profile_dog.log
-  part stress_dog_trot 60 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
-    --out $R/stress_dog_trot.json | tail -4
 fi
 
 if [[ $1 == bench ]]; then
