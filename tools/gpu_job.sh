@@ -28,7 +28,9 @@ part() {  # part NAME MAX_SECONDS CMD... : runs CMD with min(MAX, time left) or 
   echo "[t=$(( $(date +%s) - T0 ))s] $name (limit ${t}s)"; timeout $t "$@" 2>&1 | grep -v "$F"
 }
 R=$OUT/res; mkdir -p $R  # everything but the cache goes back as one tarball (8 files at most)
-touch /tmp/job_start
+# Kernels compiled on this machine are newer than its first call's mark (set once per machine,
+# after unpack.sh restored the staged cache): EXPORT_CACHE=1 brings them back for the next stage.
+[[ -e /tmp/cache_mark ]] || touch /tmp/cache_mark
 nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm --format=csv,noheader | tee $R/gpu.txt
 DMC="hopper-hop dog-run humanoid-walk quadruped-run acrobot-swingup humanoid-run dog-trot"
 MW="mw-reach mw-push mw-hammer mw-sweep mw-coffee-push mw-stick-pull mw-hand-insert"
@@ -112,8 +114,8 @@ if [[ $1 == study ]]; then
     2>/dev/null | xz -T0 -3 > $OUT/$name.tar.xz); ls -la $OUT
 fi
 
-if [[ $1 == mw ]]; then  # the kernels compiled here that the staged cache lacked, for next time
-  (cd ~/.cache && find warp -type f -newer /tmp/job_start | tar -cf - -T - | xz -T0 -6 \
+if [[ $1 == mw || -n $EXPORT_CACHE ]]; then  # kernels compiled here that the staged cache lacked
+  (cd ~/.cache && find warp -type f -newer /tmp/cache_mark | tar -cf - -T - | xz -T0 -6 \
     | split -b 15m -d - $OUT/warpcache-new.tar.xz.)
 fi
 tar -C $OUT -cJf $OUT/results_$1.tar.xz res && rm -rf $R  # one per mode: modes can share a call
