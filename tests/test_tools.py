@@ -146,3 +146,28 @@ def test_runs_as_module(module):
   )
   assert done.returncode == 0, done.stderr
   assert "--device" in done.stdout and "--out" in done.stdout
+
+
+def test_bench_learner_rows(tmp_path):
+  """Groups multiply the agents of a row, both kernel variants run, launches are counted, and
+  the legacy variant leaves the fused path on afterwards."""
+  from bitterwarp.tools import bench_learner
+  from bitterwarp.trainer import prng
+
+  out = tmp_path / "learner.json"
+  argv = ["--pops", "2", "--groups", "1", "2", "--obs-dim", "5", "--act-dim", "2", "--precisions", "fp32"]
+  argv += ["--kernels", "fused", "legacy", "--iters", "1", "--repeats", "1", "--out", str(out)]
+  rows = bench_learner.main(argv)
+  mine = [r for r in rows if r.get("kernels") in ("fused", "legacy")]
+  assert [(r["P"], r["groups"], r["kernels"]) for r in mine] == [
+    (2, 1, "fused"),
+    (2, 1, "legacy"),
+    (4, 2, "fused"),
+    (4, 2, "legacy"),
+  ]
+  assert all(r["finite"] and r["kernels_per_update"] > 100 for r in rows), rows
+  # Two groups launch each group's kernels once: about twice one group's.
+  assert 1.8 < mine[2]["kernels_per_update"] / mine[0]["kernels_per_update"] < 2.2
+  assert rows[-1]["mode"].startswith("baseline")
+  assert json.loads(out.read_text())["rows"][0]["P"] == 2
+  assert prng._fused_ok.get("cuda:0") is not False

@@ -66,6 +66,9 @@ class Args:
   groups: tuple[int, ...] = (1,)
   """Numbers G of config groups of P agents each, updated in one step, each on its own CUDA stream (as the
   loop runs a mixed population): P x G agents per row."""
+  count_kernels: bool = True
+  """Count the kernels one eager step launches (torch.profiler: CUDA kernels on a GPU; on the
+  CPU, the aten ops that compute, i.e. leaf ops other than views and allocations)."""
   out: str | None = None
   """Write the rows as JSON."""
 
@@ -116,6 +119,39 @@ def _capture(step, device, graph: bool):
     return step, "eager", f"graph capture failed: {type(e).__name__}: {str(e)[:160]}"
 
 
+# Leaf aten ops that launch no kernel (views, metadata, allocation), left out of the CPU count.
+_NO_KERNEL = {
+  "aten::" + n
+  for n in (
+    "empty empty_strided empty_like as_strided view _reshape_alias reshape _unsafe_view expand slice "
+    "select narrow split unsqueeze squeeze permute t transpose alias detach lift_fresh flatten "
+    "resolve_conj resolve_neg result_type to _to_copy"
+  ).split()
+}
+
+
+def count_kernels(step, device) -> int | None:
+  """Kernels one call of step launches (on CUDA: CUDA kernel events; CPU: computing aten ops)."""
+  from torch.profiler import ProfilerActivity, profile
+
+  acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+  try:
+    with profile(activities=acts) as prof:
+      step()
+      if device.type == "cuda":
+        torch.cuda.synchronize()
+  except Exception as e:  # no CUPTI, say: the row keeps its timing
+    print(f"kernel count failed: {type(e).__name__}: {e}", file=sys.stderr)
+    return None
+  if device.type == "cuda":
+    return sum(1 for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA)
+  return sum(
+    1
+    for e in prof.events()
+    if e.name.startswith("aten::") and not e.cpu_children and e.name not in _NO_KERNEL
+  )
+
+
 def _time(run, device, args: Args) -> float:
   """Median seconds per call over `repeats` rounds of `iters` calls."""
   times = []
@@ -156,6 +192,8 @@ def bench_one(args: Args, P: int, precision: str, kernels: str = "fused", groups
   def step():
     graphs.fork([functools.partial(one, *part) for part in parts], streams)
 
+  step()  # first calls compile and settle (NVRTC, cuBLAS handles, the allocator)
+  kernels_per_step = count_kernels(step, device) if args.count_kernels else None
   run, mode, note = _capture(step, device, args.graph)
   dt = _time(run, device, args)
   prng.use_fused(True)
@@ -172,6 +210,7 @@ def bench_one(args: Args, P: int, precision: str, kernels: str = "fused", groups
     "agent_updates_per_s": P_all / dt,
     "tflops": flops / dt / 1e12,
     "replay_capacity_per_agent": args.capacity,
+    "kernels_per_update": kernels_per_step,
     "finite": finite,
     "note": note,
   }
@@ -250,6 +289,8 @@ def bench_baseline(args: Args, precision: str) -> dict:
         for pt, pq in zip(t.parameters(), q.parameters(), strict=True):
           pt.lerp_(pq, 0.005)
 
+  step()  # first calls compile and settle (NVRTC, cuBLAS handles, the allocator)
+  kernels_per_step = count_kernels(step, device) if args.count_kernels else None
   run, mode, note = _capture(step, device, args.graph)
   dt = _time(run, device, args)
   flops = update_flops(D, A, H, B)
@@ -261,6 +302,7 @@ def bench_baseline(args: Args, precision: str) -> dict:
     "agent_updates_per_s": 1 / dt,
     "tflops": flops / dt / 1e12,
     "replay_capacity_per_agent": N,
+    "kernels_per_update": kernels_per_step,
     "finite": bool(torch.isfinite(log_alpha).all()),
     "note": note,
   }
@@ -298,15 +340,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
     f"\n{name}, {datetime.date.today()}, config {args.config}, obs {args.obs_dim}, act {args.act_dim}, "
     f"B {args.batch}: `{' '.join(sys.argv)}`\n"
   )
-  print("| P | groups | precision | kernels | mode | µs/update | agent-updates/s | TFLOP/s | replay/agent |")
-  print("|---|---|---|---|---|---|---|---|---|")
+  print(
+    "| P | groups | precision | kernels | mode | launches | µs/update | agent-updates/s | TFLOP/s | replay |"
+  )
+  print("|---|---|---|---|---|---|---|---|---|---|")
   for r in rows:
     kern = r.get("kernels", "plain")
     if r.get("mode", "").endswith("failed"):
-      print(f"| {r['P']} | {r.get('groups', 1)} | {r['precision']} | {kern} | failed | | | | {r['note']} |")
+      print(f"| {r['P']} | {r.get('groups', 1)} | {r['precision']} | {kern} | failed | | | | | {r['note']} |")
       continue
     print(
       f"| {r['P']} | {r.get('groups', 1)} | {r['precision']} | {kern} | {r['mode']} | "
+      f"{r.get('kernels_per_update') or ''} | "
       f"{r['us_per_update']:.0f} | {r['agent_updates_per_s']:.4g} | {r['tflops']:.3g} | "
       f"{r['replay_capacity_per_agent']} |"
     )
