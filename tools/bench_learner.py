@@ -66,6 +66,12 @@ class Args:
   groups: tuple[int, ...] = (1,)
   """Numbers G of config groups of P agents each, updated in one step, each on its own CUDA stream (as the
   loop runs a mixed population): P x G agents per row."""
+  configs: tuple[str, ...] = ()
+  """Instead of `config` x `groups`: these configs with P seeds each, in learner groups as the
+  training loop forms them (`--stack`)."""
+  stack: tuple[bool, ...] = (True,)
+  """With `configs`: stack configs of one `config.stack_key` into one group (True), one group per
+  config (False), or both side by side (True False)."""
   count_kernels: bool = True
   """Count the kernels one eager step launches (torch.profiler: CUDA kernels on a GPU; on the
   CPU, the aten ops that compute, i.e. leaf ops other than views and allocations)."""
@@ -167,21 +173,35 @@ def _time(run, device, args: Args) -> float:
   return statistics.median(times)
 
 
-def bench_one(args: Args, P: int, precision: str, kernels: str = "fused", groups: int = 1) -> dict:
+def _group_specs(args: Args, P: int, groups: int, stack: bool) -> list[tuple]:
+  """(Learner config argument, agents) per learner group of a row."""
+  if not args.configs:
+    return [(config_lib.parse(args.config), P)] * groups
+  cfgs = [config_lib.parse(c) for c in args.configs]
+  return [
+    (cfgs[idx[0]] if len(idx) == 1 else [(cfgs[i], P) for i in idx], len(idx) * P)
+    for idx in config_lib.stack_groups(cfgs, stack)
+  ]
+
+
+def bench_one(
+  args: Args, P: int, precision: str, kernels: str = "fused", groups: int = 1, stack: bool = True
+) -> dict:
   device = torch.device(args.device)
   torch.backends.cuda.matmul.allow_tf32 = precision == "tf32"
   torch.backends.cudnn.allow_tf32 = precision == "tf32"
   prng.use_fused(kernels == "fused")
-  cfg = config_lib.parse(args.config)
-  parts = []
-  for g in range(groups):
-    learner = Learner(cfg, args.obs_dim, args.act_dim, device)
+  parts, first = [], 0
+  for spec, n in _group_specs(args, P, groups, stack):
+    learner = Learner(spec, args.obs_dim, args.act_dim, device)
     for opt in (learner.actor_opt, learner.critic_opt, learner.alpha_opt):
       opt.multi_tensor = kernels == "fused"
-    seeds = list(range(g * P, (g + 1) * P))
-    replay = Replay(P, 1, args.capacity, args.obs_dim, args.act_dim, seeds=seeds, device=device)
-    _fill(replay, P, args.obs_dim, args.act_dim, device)
+    seeds = list(range(first, first + n))
+    first += n
+    replay = Replay(n, 1, args.capacity, args.obs_dim, args.act_dim, seeds=seeds, device=device)
+    _fill(replay, n, args.obs_dim, args.act_dim, device)
     parts.append((learner, learner.init_state(seeds), replay))
+  groups = len(parts)
   streams = graphs.group_streams(device, groups)
   autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
@@ -197,12 +217,14 @@ def bench_one(args: Args, P: int, precision: str, kernels: str = "fused", groups
   run, mode, note = _capture(step, device, args.graph)
   dt = _time(run, device, args)
   prng.use_fused(True)
-  flops = update_flops(args.obs_dim, args.act_dim, 256, args.batch) * P * groups
+  P_all = first
+  flops = update_flops(args.obs_dim, args.act_dim, 256, args.batch) * P_all
   finite = all(bool(torch.isfinite(st.log_alpha).all()) for _, st, _ in parts)
-  P_all = P * groups
   return {
     "P": P_all,
     "groups": groups,
+    "configs": len(args.configs) or 1,
+    "stacked": stack if args.configs else None,
     "kernels": kernels,
     "precision": precision,
     "mode": mode,
@@ -312,9 +334,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
   args = tyro.cli(Args, args=argv)
   name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
   rows = []
-  for P, G, prec, kern in itertools.product(args.pops, args.groups, args.precisions, args.kernels):
+  shapes = [(G, True) for G in args.groups] if not args.configs else [(1, st) for st in args.stack]
+  for P, (G, st), prec, kern in itertools.product(args.pops, shapes, args.precisions, args.kernels):
     try:
-      rows.append(bench_one(args, P, prec, kern, G))
+      rows.append(bench_one(args, P, prec, kern, G, st))
     except Exception as e:
       note = f"{type(e).__name__}: {e}"[:300]
       rows.append(

@@ -343,6 +343,15 @@ def stack_key(cfg: AgentConfig) -> tuple:
   return (cfg.sac, net, n.ln_eps, n.sn_power_iterations, step, p.sam if p.kind == "sam" else None)
 
 
+def stack_groups(cfgs: list[AgentConfig], stack: bool = True) -> list[list[int]]:
+  """Indices of cfgs per learner group: one group per `stack_key` in order of first appearance
+  (configs in their given order within it), or one group per config when stack is False."""
+  groups: dict = {}
+  for i, c in enumerate(cfgs):
+    groups.setdefault(stack_key(c) if stack else i, []).append(i)
+  return list(groups.values())
+
+
 def parse_many(names: list[str] | str) -> list[AgentConfig]:
   """Parses a list (or comma-separated string) of names; all are checked before any is returned."""
   if isinstance(names, str):

@@ -359,12 +359,10 @@ class Trainer:
     self.E = E
     sac_cfg = cfg.sac_config()
     cfgs = [config.scale_schedules(config.parse(c, sac_cfg), cfg.schedule_scale) for c in cfg.configs]
-    stacks: dict = {}  # group key -> config indices, groups in order of first appearance
-    for i, c in enumerate(cfgs):
-      stacks.setdefault(config.stack_key(c) if cfg.stack_configs else i, []).append(i)
-    self.agent_list = [(cfg.configs[i], s) for idx in stacks.values() for i in idx for s in cfg.seeds]
+    stacks = config.stack_groups(cfgs, cfg.stack_configs)  # config indices per learner group
+    self.agent_list = [(cfg.configs[i], s) for idx in stacks for i in idx for s in cfg.seeds]
     self.P = P = len(self.agent_list)
-    sizes = [len(idx) * S for idx in stacks.values()]
+    sizes = [len(idx) * S for idx in stacks]
     starts = np.cumsum([0, *sizes]).tolist()
     self.groups = [slice(a, b) for a, b in zip(starts[:-1], starts[1:], strict=True)]
     self.population = Population(
@@ -372,7 +370,7 @@ class Trainer:
         (cfgs[idx[0]], list(cfg.seeds))
         if len(idx) == 1
         else ([(cfgs[i], S) for i in idx], list(cfg.seeds) * len(idx))
-        for idx in stacks.values()
+        for idx in stacks
       ],
       self.obs_dim,
       self.act_dim,

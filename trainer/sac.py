@@ -267,6 +267,9 @@ class Learner:
       not_done=not_done,
       alpha=alpha,
       gamma=s.gamma,
+      restrict=lambda sl: functools.partial(
+        self.q_values, _member_rows(state.critic, sl), _member_rows(state.critic_buffers, sl)
+      ),
     )
     rule_stats = self.rule.after_critic(state.rule, ctx)
 
@@ -372,6 +375,11 @@ class Learner:
       out[f"recycled_{name}"] = n.to(torch.float32)
     state.redos.add_(mask.to(torch.int64))
     return out
+
+
+def _member_rows(tensors: dict[str, torch.Tensor], sl: slice, members: int = 2) -> dict[str, torch.Tensor]:
+  """Views of agents [sl] in [P * members, ...] stacked tensors (agent p's members at p * members + j)."""
+  return {k: t[sl.start * members : sl.stop * members] for k, t in tensors.items()}
 
 
 def _differ(parts) -> str:

@@ -49,6 +49,7 @@ class CriticContext:
     not_done: 1 - terminated.
     alpha: temperature [P].
     gamma: discount.
+    restrict: restrict(agent slice) -> q_online of those agents alone (`subset`); None: no subsets.
   """
 
   q_online: object
@@ -61,6 +62,17 @@ class CriticContext:
   not_done: torch.Tensor
   alpha: torch.Tensor
   gamma: float
+  restrict: object = None
+
+  def subset(self, sl: slice) -> CriticContext:
+    """The context of agents [sl] alone: their critics, their batches."""
+    if self.restrict is None:
+      raise ValueError("this CriticContext has no restrict(): it cannot be split by agent")
+    cut = {k: getattr(self, k)[sl] for k in _PER_AGENT}
+    return dataclasses.replace(self, q_online=self.restrict(sl), restrict=None, **cut)
+
+
+_PER_AGENT = ("obs", "action", "reward", "next_obs", "next_action", "next_logp", "not_done", "alpha")
 
 
 class FixedBeta:
@@ -214,14 +226,16 @@ class Mixed:
 
   @torch.no_grad()
   def after_critic(self, st, ctx: CriticContext) -> dict[str, torch.Tensor]:
+    """Each rule's hook on its own agents' critics and batches; its stats are 0 elsewhere."""
     out = {}
+    P = self.slices[-1].stop
     for (rule, _), sl, s in self._each(st):
-      if isinstance(rule, Gpl):
-        delta = rule.residual(ctx)
-        rule.step(s, delta[sl])
-        mine = torch.zeros_like(delta)
-        mine[sl] = delta[sl]  # 0 for the agents of other rules
-        out["gpl_residual"] = out["gpl_residual"] + mine if "gpl_residual" in out else mine
+      if type(rule).after_critic is FixedBeta.after_critic:
+        continue  # nothing to do (and no subset to cut)
+      for k, v in rule.after_critic(s, ctx.subset(sl)).items():
+        if k not in out:
+          out[k] = torch.zeros(P, dtype=v.dtype, device=v.device)
+        out[k][sl] = v
     return out
 
   def observe_returns(self, st, returns: torch.Tensor, mask: torch.Tensor) -> None:
