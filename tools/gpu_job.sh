@@ -45,30 +45,33 @@ if [[ $1 == prep ]]; then
   mkdir -p /tmp/warm
   for t in ${WARM:-$MW}; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
   part cuda_tests 100 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py | tail -3
+  # Fused random bits + multi-tensor Adam vs the legacy kernels, side by side, hopper-sized nets;
+  # then the study grid's 16 configs x 5 seeds, stacked (5 groups) and not (16); dog-sized P = 1
+  # with the single-agent baseline.
+  part learner_hop 50 python -m tools.bench_learner --device cuda --pops 5 --obs-dim 15 --act-dim 4 \
+    --precisions tf32 --kernels fused legacy --iters 10 --repeats 3 --no-baseline \
+    --out $R/learner_hopper.json | grep "^|"
+  part learner_c16 60 python -m tools.bench_learner --device cuda --pops 5 --configs ${C16//,/ } \
+    --stack True False --obs-dim 15 --act-dim 4 --precisions tf32 --iters 10 --repeats 3 --no-baseline \
+    --out $R/learner_c16.json | grep "^|"
+  part learner_dog 40 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
+    --kernels fused legacy --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
   # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
   part profile_dog 40 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
     --out $R/profile_dog-run.json | tail -22 | tee $R/profile_dog.log
   part stress_dog_trot 60 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
     --out $R/stress_dog_trot.json | tail -4
-  # Fused random bits + multi-tensor Adam vs the legacy kernels, side by side: hopper-sized nets
-  # (one group of 5, 16 groups of 5 as the unstacked grid runs them) and dog-sized at P = 1 with
-  # the single-agent baseline.
-  part learner_hop 70 python -m tools.bench_learner --device cuda --pops 5 --groups 1 16 --obs-dim 15 \
-    --act-dim 4 --precisions tf32 --kernels fused legacy --iters 10 --repeats 3 --no-baseline \
-    --out $R/learner_hopper.json | grep "^|"
-  part learner_dog 40 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
-    --kernels fused legacy --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
-  # The training probe, 16 configs x 5 seeds on hopper-hop: stacked (5 groups) and not (16).
+  # Training probes: 16 configs x 5 seeds on hopper-hop (stacked), and the learner issue's latency
+  # goal, 10 seeds x 1M steps of hopper-hop at RR 2 (one config), then the unstacked probe.
   part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
-  part probe_p80_rr2_unstacked 40 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
-    --total-steps 2000 --eval-interval 2000 --name p80u --no-stack-configs $TRAIN | grep "^done" \
-    | tee $R/probe_unstacked.txt
   cp /tmp/probe.txt $R/
-  # The learner issue's latency goal: 10 seeds x 1M steps of hopper-hop at RR 2 (one config).
   part probe_p10 30 python -m tools.train --task hopper-hop --configs none+none+none \
     --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 4000 --eval-interval 4000 --name p10 $TRAIN \
     | grep "^done" | tee $R/probe_p10.txt
+  part probe_p80_rr2_unstacked 40 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+    --total-steps 2000 --eval-interval 2000 --name p80u --no-stack-configs $TRAIN | grep "^done" \
+    | tee $R/probe_unstacked.txt
 fi
 
 if [[ $1 == bench ]]; then
