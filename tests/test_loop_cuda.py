@@ -1,26 +1,81 @@
-"""The CUDA-graph loop equals the eager loop on the GPU (skipped without CUDA).
+"""CUDA graphs and group streams change no number (skipped without CUDA).
 
-Same run three ways on CUDA: eager and sequential groups, graphs with sequential groups, graphs
-with each group on its own stream. Every agent's parameters and the logged returns must agree.
-Graph replays launch the same kernels as the eager calls, so the match is expected to be exact;
-the tolerance only allows for cuBLAS picking another algorithm for a different stream.
+Two levels:
+- The learner alone, on fixed batches: a population update replayed as a CUDA graph, with each
+  group on its own stream, equals the eager update. Graph replays launch the same kernels, so the
+  match is expected to be exact; the tolerance allows only for cuBLAS picking another algorithm
+  on another stream.
+- The whole loop, three ways (eager; graphs; graphs and streams) on cartpole-swingup, a task
+  without contacts. On the GPU mujoco_warp's contact and constraint assembly uses atomics, so
+  the physics of a task with contacts need not repeat bit for bit from run to run, and a few
+  hundred steps of training amplify a last-bit difference; cartpole keeps the comparison about
+  our graphs. Every hot part must have been captured (a failed capture falls back to eager and
+  would hide here), and parameters and returns must agree.
 """
+
+import functools
 
 import numpy as np
 import pytest
 import torch
 import warp as wp
 
+from bitterwarp.trainer import config, graphs
 from bitterwarp.trainer.loop import TrainConfig, Trainer
+from bitterwarp.trainer.sac import Population
 
 wp.init()
 pytestmark = pytest.mark.skipif(not wp.is_cuda_available(), reason="needs CUDA")
 
+CONFIGS = ("none+none+none", "cdq+ln+res", "top+sn+redo", "gpl+wd+none")
+
+
+def _flat(pop):
+  return [
+    torch.cat([v.detach().reshape(-1) for v in (*st.actor.values(), *st.critic.values())]).cpu()
+    for st in pop.states
+  ]
+
+
+def test_learner_graph_and_streams_match_eager():
+  torch.backends.cuda.matmul.allow_tf32 = False
+  D, A, B = 7, 3, 64
+  sac = config.SACConfig(hidden=(64, 64), batch_size=B)
+  gen = torch.Generator().manual_seed(0)
+  batches = [
+    {
+      "obs": torch.randn(4, B, D, generator=gen),
+      "action": torch.rand(4, B, A, generator=gen) * 2 - 1,
+      "reward": torch.randn(4, B, generator=gen),
+      "next_obs": torch.randn(4, B, D, generator=gen),
+      "terminated": (torch.rand(4, B, generator=gen) < 0.1).float(),
+    }
+    for _ in range(3)
+  ]
+  out = []
+  for graphed in (False, True):
+    pop = Population([(config.parse(c, sac), [0, 1, 2, 3]) for c in CONFIGS], D, A, "cuda")
+    static = [{k: v.cuda() for k, v in batches[0].items()} for _ in CONFIGS]
+    streams = graphs.group_streams("cuda", len(CONFIGS)) if graphed else None
+    fn = functools.partial(pop.update, static, streams)
+    step = graphs.Graphed(fn, "cuda", enabled=graphed, name="update")
+    for i in range(12):
+      for b in static:
+        for k, v in b.items():
+          v.copy_(batches[i % 3][k])
+      step()
+    torch.cuda.synchronize()
+    assert step.graph is not None or not graphed, step.error
+    out.append(_flat(pop))
+  for name, eager, graph in zip(CONFIGS, *out, strict=True):
+    assert torch.isfinite(eager).all(), name
+    np.testing.assert_allclose(graph.numpy(), eager.numpy(), rtol=1e-5, atol=1e-6, err_msg=name)
+
 
 def _run(tmp_path, name, **kw):
   cfg = TrainConfig(
-    task="hopper-hop",
-    configs=("none+none+none", "cdq+ln+res", "top+sn+redo"),
+    task="cartpole-swingup",
+    configs=CONFIGS,
     seeds=(0, 1),
     total_steps=400,
     random_steps=100,
@@ -42,25 +97,21 @@ def _run(tmp_path, name, **kw):
   )
   t = Trainer(cfg, resume=False)
   t.run()
-  params = [
-    torch.cat([v.detach().reshape(-1) for v in (*st.actor.values(), *st.critic.values())]).cpu()
-    for st in t.population.states
-  ]
-  graphs_used = {k: g.graph is not None for k, g in t._g.items()}
-  return params, [r["return"] for r in t.rows], graphs_used
+  graphed = {k: (g.graph is not None, g.error) for k, g in t._g.items()}
+  return _flat(t.population), [r["return"] for r in t.rows], graphed
 
 
-def test_graphs_and_streams_match_eager(tmp_path):
+def test_loop_graphs_and_streams_match_eager(tmp_path):
   torch.backends.cuda.matmul.allow_tf32 = False
   eager, r_eager, _ = _run(tmp_path, "eager", cuda_graphs=False, concurrent_groups=False)
   graph, r_graph, used = _run(tmp_path, "graph", cuda_graphs=True, concurrent_groups=False)
   both, r_both, used2 = _run(tmp_path, "both", cuda_graphs=True, concurrent_groups=True)
-  assert used["update"] and used["act_train_policy"] and used["store_train_policy"], used
-  assert used2["update"], used2
-  for a, b, c in zip(eager, graph, both, strict=True):
-    assert torch.isfinite(a).all()
-    np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(c.numpy(), a.numpy(), rtol=1e-5, atol=1e-6)
+  for part in ("update", "act_train_policy", "store_train_policy", "store_val"):
+    assert used[part][0] and used2[part][0], (part, used[part], used2[part])
+  for g, (a, b, c) in enumerate(zip(eager, graph, both, strict=True)):
+    assert torch.isfinite(a).all(), g
+    np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-5, atol=1e-6, err_msg=f"graphs, group {g}")
+    np.testing.assert_allclose(c.numpy(), a.numpy(), rtol=1e-5, atol=1e-6, err_msg=f"streams, group {g}")
   np.testing.assert_allclose(r_graph, r_eager, rtol=1e-4, atol=1e-4)
   np.testing.assert_allclose(r_both, r_eager, rtol=1e-4, atol=1e-4)
 

@@ -44,7 +44,8 @@ if [[ $1 == prep ]]; then
   # per task, in sessions of their own (setsid) so they go on compiling between calls.
   mkdir -p /tmp/warm
   for t in ${WARM:-$MW}; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
-  part cuda_tests 100 python -m pytest -q -x -p no:cacheprovider tests/test_loop_cuda.py | tail -3
+  part cuda_tests 100 python -m pytest -q -p no:cacheprovider --tb=short tests/test_loop_cuda.py \
+    | tee $R/cuda_tests.log | tail -25
   # Fused random bits + multi-tensor Adam vs the legacy kernels, side by side, hopper-sized nets;
   # then the study grid's 16 configs x 5 seeds, stacked (5 groups) and not (16); dog-sized P = 1
   # with the single-agent baseline.
@@ -57,9 +58,9 @@ if [[ $1 == prep ]]; then
   part learner_dog 40 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
     --kernels fused legacy --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
   # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
-  part profile_dog 40 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
+  part profile_dog 90 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
     --out $R/profile_dog-run.json | tail -22 | tee $R/profile_dog.log
-  part stress_dog_trot 60 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
+  part stress_dog_trot 90 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
     --out $R/stress_dog_trot.json | tail -4
   # Training probes: 16 configs x 5 seeds on hopper-hop (stacked), and the learner issue's latency
   # goal, 10 seeds x 1M steps of hopper-hop at RR 2 (one config), then the unstacked probe.
