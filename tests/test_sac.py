@@ -109,11 +109,27 @@ def test_critic_loss_falls_on_toy_problem(name):
   losses = []
   for _ in range(300):
     idx = torch.randint(0, N, (B,), generator=g)
-    batch = dict(obs=obs[:, idx], action=act[:, idx], reward=rew[:, idx], next_obs=obs[:, idx],
-                 terminated=torch.ones(P, B))
+    batch = dict(
+      obs=obs[:, idx],
+      action=act[:, idx],
+      reward=rew[:, idx],
+      next_obs=obs[:, idx],
+      terminated=torch.ones(P, B),
+    )
     _, stats = ln.update(st, batch)
     losses.append(stats["critic_loss"])
   first = torch.stack(losses[:20]).mean(0)
   last = torch.stack(losses[-20:]).mean(0)
   assert (last < 0.4 * first).all(), (first, last)
   np.testing.assert_array_less(last.numpy(), 0.3 * 2 * rew.var().item())
+
+
+def test_stacked_group_rejects_configs_of_another_builder():
+  with pytest.raises(ValueError, match="network builder"):
+    sac.Learner([(config.parse("none+ln+none", SMALL), 2), (config.parse("cdq+none+res", SMALL), 2)], OD, A)
+  ln = sac.Learner(
+    [(config.parse("none+none+none", SMALL), 2), (config.parse("gpl+wd+redo", SMALL), 1)], OD, A
+  )
+  assert ln.n_agents == 3 and ln.critic_opt._per_agent is not None
+  with pytest.raises(ValueError, match="3 agents"):
+    ln.init_state([0, 1])

@@ -74,7 +74,7 @@ class Adam:
       lambda per agent (a stacked group of configs with and without WD): p <- p * (1 - lr lambda_p),
       a factor of exactly 1 where lambda_p = 0.
     multi_tensor: step with torch's multi-tensor `_foreach` ops (False: one tensor at a time, the
-      same arithmetic with more launches; kept for `tools.bench_learner --legacy`).
+      same arithmetic with more launches; `tools.bench_learner --kernels legacy` times it).
   """
 
   def __init__(
@@ -92,6 +92,7 @@ class Adam:
       weight_decay, per_agent = per_agent[0], None
     self.weight_decay = weight_decay
     self._factors = {}  # per-agent decay factors [P], one copy per device (made in `init`)
+    self._per_agent = None
     if per_agent is not None:
       self._per_agent = [1.0 - lr * w for w in per_agent]
       self._decay = lambda ps: torch._foreach_mul_(ps, _members(self._factors[ps[0].device], ps))
@@ -101,7 +102,7 @@ class Adam:
 
   def init(self, params: dict[str, torch.Tensor], P: int) -> AdamState:
     dev = next(iter(params.values())).device
-    if hasattr(self, "_per_agent"):
+    if self._per_agent is not None:
       if len(self._per_agent) != P:
         raise ValueError(f"{len(self._per_agent)} per-agent weight decays for {P} agents")
       self._factors.setdefault(dev, torch.tensor(self._per_agent, dtype=torch.float32, device=dev))

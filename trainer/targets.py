@@ -176,30 +176,22 @@ class Gpl(FixedBeta):
 
   @torch.no_grad()
   def after_critic(self, st, ctx: CriticContext) -> dict[str, torch.Tensor]:
-    delta = self.residual(ctx)
-    self.step(st, delta)
-    return {"gpl_residual": delta}
-
-  @staticmethod
-  @torch.no_grad()
-  def residual(ctx: CriticContext) -> torch.Tensor:
-    """The estimated approximation error per agent [P], from the online critics after their step."""
     q_sa = ctx.q_online(ctx.obs, ctx.action).mean(dim=1)
     q_next = ctx.q_online(ctx.next_obs, ctx.next_action).mean(dim=1)
     boot = ctx.reward + ctx.gamma * ctx.not_done * (q_next - ctx.alpha[:, None] * ctx.next_logp)
-    return (q_sa - boot).mean(dim=1)
-
-  def step(self, st, delta: torch.Tensor) -> None:
+    delta = (q_sa - boot).mean(dim=1)  # [P]
     # Loss -beta * delta: its gradient in beta is -delta.
     self.opt.step({"beta": st["beta"]}, {"beta": -delta}, st["opt"])
+    return {"gpl_residual": delta}
 
 
 class Mixed:
   """Several rules side by side in one stacked group: rule i owns agents [a_i, a_i + n_i).
 
-  Each rule keeps its own state for its own agents; `beta` concatenates theirs. GPL's residual
-  needs the whole group's online critics, so it is computed for the group and each GPL part steps
-  on its own agents' rows (every op is per agent: an agent's numbers are those it gets alone).
+  Each rule keeps its own state for its own agents; `beta` concatenates theirs. Each hook sees its
+  own agents only: their returns, and for `after_critic` (GPL) `CriticContext.subset`, views of
+  their critics and batches. Every op is per agent, so an agent's numbers are those it gets in a
+  group of its own config.
 
   Args:
     parts: (rule, number of agents) in agent order.
