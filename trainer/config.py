@@ -340,7 +340,14 @@ def stack_key(cfg: AgentConfig) -> tuple:
   n, p = cfg.network, cfg.plasticity
   net = n.kind if n.kind in ("ln", "sn") else "plain"
   step = p.kind if p.kind in ("crelu", "sam") else "plain"
-  return (cfg.sac, net, n.ln_eps, n.sn_power_iterations, step, p.sam if p.kind == "sam" else None)
+  return (
+    ("SAC settings", cfg.sac),
+    ("network builder", net),
+    ("LayerNorm eps", n.ln_eps),
+    ("SN iterations", n.sn_power_iterations),
+    ("activation / gradient step", step),
+    ("SAM settings", p.sam if p.kind == "sam" else None),
+  )
 
 
 def stack_groups(cfgs: list[AgentConfig], stack: bool = True) -> list[list[int]]:

@@ -383,16 +383,9 @@ def _member_rows(tensors: dict[str, torch.Tensor], sl: slice, members: int = 2) 
 
 
 def _differ(parts) -> str:
-  names = (
-    "SAC settings",
-    "network builder",
-    "LayerNorm eps",
-    "SN iterations",
-    "activation / gradient step",
-    "SAM settings",
-  )
+  """The parts of `config.stack_key` in which the configs of parts differ."""
   keys = [config_lib.stack_key(c) for c, _ in parts]
-  return ", ".join(n for i, n in enumerate(names) if len({k[i] for k in keys}) > 1)
+  return ", ".join(name for i, (name, _) in enumerate(keys[0]) if len({k[i][1] for k in keys}) > 1)
 
 
 class Population:
