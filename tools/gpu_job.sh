@@ -27,6 +27,7 @@ part() {  # part NAME MAX_SECONDS CMD... : runs CMD with min(MAX, time left) or 
   if (( t < 15 )); then echo "[skip $name: ${l}s left]"; return; fi
   echo "[t=$(( $(date +%s) - T0 ))s] $name (limit ${t}s)"; timeout $t "$@" 2>&1 | grep -v "$F"
 }
+want() { [[ -z $PARTS || " $PARTS " == *" $1 "* ]]; }  # PARTS="a b": run only those parts of a mode
 R=$OUT/res; mkdir -p $R  # everything but the cache goes back as one tarball (8 files at most)
 # Kernels compiled on this machine are newer than its first call's mark (set once per machine,
 # after unpack.sh restored the staged cache): EXPORT_CACHE=1 brings them back for the next stage.
@@ -44,33 +45,33 @@ if [[ $1 == prep ]]; then
   # per task, in sessions of their own (setsid) so they go on compiling between calls.
   mkdir -p /tmp/warm
   for t in ${WARM:-$MW}; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
-  part cuda_tests 100 python -m pytest -q -p no:cacheprovider --tb=short tests/test_loop_cuda.py \
+  want cuda_tests && part cuda_tests 100 python -m pytest -q -p no:cacheprovider --tb=short tests/test_loop_cuda.py \
     | tee $R/cuda_tests.log | tail -25
   # Fused random bits + multi-tensor Adam vs the legacy kernels, side by side, hopper-sized nets;
   # then the study grid's 16 configs x 5 seeds, stacked (5 groups) and not (16); dog-sized P = 1
   # with the single-agent baseline.
-  part learner_hop 50 python -m tools.bench_learner --device cuda --pops 5 --obs-dim 15 --act-dim 4 \
+  want learner_hop && part learner_hop 50 python -m tools.bench_learner --device cuda --pops 5 --obs-dim 15 --act-dim 4 \
     --precisions tf32 --kernels fused legacy --iters 10 --repeats 3 --no-baseline \
     --out $R/learner_hopper.json | grep "^|"
-  part learner_c16 60 python -m tools.bench_learner --device cuda --pops 5 --configs ${C16//,/ } \
+  want learner_c16 && part learner_c16 60 python -m tools.bench_learner --device cuda --pops 5 --configs ${C16//,/ } \
     --stack True False --obs-dim 15 --act-dim 4 --precisions tf32 --iters 10 --repeats 3 --no-baseline \
     --out $R/learner_c16.json | grep "^|"
-  part learner_dog 40 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
+  want learner_dog && part learner_dog 40 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
     --kernels fused legacy --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
   # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
-  part profile_dog 90 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
+  want profile_dog && part profile_dog 90 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
     --out $R/profile_dog-run.json | tail -22 | tee $R/profile_dog.log
-  part stress_dog_trot 90 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
+  want stress_dog_trot && part stress_dog_trot 90 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
     --out $R/stress_dog_trot.json | tail -4
   # Training probes: 16 configs x 5 seeds on hopper-hop (stacked), and the learner issue's latency
   # goal, 10 seeds x 1M steps of hopper-hop at RR 2 (one config), then the unstacked probe.
-  part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+  want probe_p80_rr2 && part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
   cp /tmp/probe.txt $R/
-  part probe_p10 30 python -m tools.train --task hopper-hop --configs none+none+none \
+  want probe_p10 && part probe_p10 30 python -m tools.train --task hopper-hop --configs none+none+none \
     --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 4000 --eval-interval 4000 --name p10 $TRAIN \
     | grep "^done" | tee $R/probe_p10.txt
-  part probe_p80_rr2_unstacked 40 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+  want probe_p80_rr2_unstacked && part probe_p80_rr2_unstacked 40 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2000 --eval-interval 2000 --name p80u --no-stack-configs $TRAIN | grep "^done" \
     | tee $R/probe_unstacked.txt
 fi
@@ -107,8 +108,8 @@ if [[ $1 == study ]]; then
       --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
     STEPS=$(python3 tools/study_steps.py /tmp/probe.txt $(left) ${CORUN:-4})
   fi
-  steps=$STEPS; echo "study: $steps env steps per agent"
-  sed -e "s/@STEPS@/$steps/" -e "s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
+  steps=$STEPS; rnd=$(( steps / 5 < 10000 ? steps / 5 : 10000 )); echo "study: $steps env steps per agent"
+  sed -e "s/@STEPS@/$steps/" -e "s/@RANDOM@/$rnd/" -e "s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
     ${GRID:-docs/study/grid.toml.in} > $R/$name.toml
   python -m tools.sweep --spec $R/$name.toml --out $out --dry-run | tail -6
   part study $(( DEADLINE - 45 )) python -m tools.sweep --spec $R/$name.toml --out $out --corun ${CORUN:-4} \
