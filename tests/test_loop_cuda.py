@@ -128,5 +128,30 @@ def test_fused_random_bits_equal_torch_ops():
       got = prng.draw_bits(seeds, stream, counters, n, fused=True)
       assert torch.equal(got, ref), (stream, n)
   z = prng.normal(seeds, prng.Stream.ACT, counters, (256, 6))  # the default path, checked on use
-  assert prng._fused_ok.get("cuda:0") is True
+  assert prng.fused_state("bits", "cuda:0") is True
   assert torch.equal(z.cpu(), prng.normal(seeds.cpu(), prng.Stream.ACT, counters.cpu(), (256, 6)))
+
+
+def test_fused_replay_hash_equals_torch_ops():
+  """The replay's fused index hash gives exactly the torch ops' bits, and sampling uses it."""
+  from bitterwarp.trainer import prng
+  from bitterwarp.trainer import replay as rp
+
+  seeds = torch.tensor([0, 1, 7, 2**33 + 5, 2**40 - 1, -3], device="cuda")
+  for counter in (0, 5, 2**32 + 9, 2**45 + 1):
+    for n in (1, 256, 1030):
+      ref = rp.hash_u32(seeds, counter, n, fused=False)
+      got = rp.hash_u32(seeds, torch.tensor(counter, device="cuda"), n, fused=True)
+      assert torch.equal(got, ref), (counter, n)
+  r = rp.Replay(3, 2, 50, 4, 2, seeds=[0, 1, 2], device="cuda")
+  rc = rp.Replay(3, 2, 50, 4, 2, seeds=[0, 1, 2], device="cpu")
+  g = torch.Generator().manual_seed(0)
+  for _ in range(30):
+    tr = (torch.randn(6, 4, generator=g), torch.rand(6, 2, generator=g), torch.randn(6, generator=g))
+    done = torch.rand(6, generator=g) < 0.1
+    for buf, dev in ((r, "cuda"), (rc, "cpu")):
+      o, a, rew = (x.to(dev) for x in tr)
+      buf.add(o, a, rew, o + 1, done.to(dev), torch.zeros_like(done).to(dev))
+  got, ref = r.sample(64), rc.sample(64)  # the default path, checked on use
+  assert prng.fused_state("replay_hash", "cuda:0") is True
+  assert torch.equal(got["index"].cpu(), ref["index"])

@@ -170,4 +170,4 @@ def test_bench_learner_rows(tmp_path):
   assert 1.8 < mine[2]["kernels_per_update"] / mine[0]["kernels_per_update"] < 2.2
   assert rows[-1]["mode"].startswith("baseline")
   assert json.loads(out.read_text())["rows"][0]["P"] == 2
-  assert prng._fused_ok.get("cuda:0") is not False
+  assert prng.fused_state("bits", "cuda:0") is not False

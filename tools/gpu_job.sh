@@ -103,11 +103,17 @@ if [[ $1 == study ]]; then
   # ledger, the results and every population's rows so far come back through $OUT, so a machine
   # lost between calls costs only the steps since the last call.
   name=${NAME:-study}; out=/tmp/$name  # NAME, GRID: another grid (docs/study/curves_*.toml.in)
-  if [[ -z $STEPS ]]; then  # size the grid from the probe (this machine's bench call, else now)
-    [[ -s /tmp/probe.txt ]] || python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
+  # The steps: STEPS, else those this machine chose for NAME before (the spec must not change between
+  # calls), else sized from the probe (this machine's, else run now) for STUDY_S seconds of device
+  # time over all the study's calls (default: what is left of this one).
+  [[ -z $STEPS && -s /tmp/$name.steps ]] && STEPS=$(cat /tmp/$name.steps)
+  if [[ -z $STEPS ]]; then
+    [[ -s /tmp/probe.txt ]] || timeout 100 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
       --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
-    STEPS=$(python3 tools/study_steps.py /tmp/probe.txt $(left) ${CORUN:-4})
+    cp /tmp/probe.txt $R/
+    STEPS=$(python3 tools/study_steps.py /tmp/probe.txt ${STUDY_S:-$(left)} ${CORUN:-4})
   fi
+  echo $STEPS > /tmp/$name.steps
   steps=$STEPS; rnd=$(( steps / 5 < 10000 ? steps / 5 : 10000 )); echo "study: $steps env steps per agent"
   sed -e "s/@STEPS@/$steps/" -e "s/@RANDOM@/$rnd/" -e "s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
     ${GRID:-docs/study/grid.toml.in} > $R/$name.toml

@@ -13,7 +13,7 @@ kernel (`torch.cuda.jiterator`, compiled by NVRTC on first use) instead of ~170 
 update draws twice, and those launches were half of a small population's update. The fused kernel
 computes the same uint32 arithmetic, so its bits equal the torch ops' exactly; the first use on
 each device checks that on the draw itself, and falls back to the torch ops (with a warning) if
-NVRTC is missing or the bits differ.
+NVRTC is missing or the bits differ (`checked`; the replay's index hash uses the same).
 
 Bit-exactness across P. PyTorch's CPU kernels run a vectorized body and a scalar tail, and
 transcendental functions (log, cos, exp) may differ in the last ulp between the two. The draws
@@ -99,19 +99,57 @@ template <typename T> T bw_bits_{stream}(T seed, T counter, T idx) {{
   return (T)h(k ^ h((unsigned int)(idx * 0x9E3779B9LL + 1)));
 }}
 """
-_fused_ok: dict[str, bool] = {}  # device -> fused kernel checked and equal (False: use torch ops)
+_fused_ok: dict[tuple[str, str], bool] = {}  # (kernel, device) -> checked and equal (False: torch ops)
+_fused_on = True  # `use_fused`
 
 
 def use_fused(enabled: bool) -> None:
-  """Turns the fused CUDA kernel off (False: torch ops everywhere) or back on (checked on next use)."""
+  """Turns the fused CUDA kernels off (False: torch ops everywhere) or back on (checked on next use)."""
+  global _fused_on
   _fused_ok.clear()
-  if not enabled:
-    _fused_ok.update({f"cuda:{i}": False for i in range(torch.cuda.device_count())})
+  _fused_on = enabled
+
+
+def fused_state(kernel: str, device) -> bool | None:
+  """Whether `kernel`'s fused version runs on `device`: True (checked equal), False, None (unchecked)."""
+  return _fused_ok.get((kernel, str(device)), None if _fused_on else False)
+
+
+def checked(kernel: str, device: torch.device, reference, fused_fn, fused: bool | None = None):
+  """`fused_fn()` in place of `reference()` on CUDA, once its result equals the reference's there.
+
+  The first eager call per (kernel, device) computes both and compares them exactly; a mismatch or
+  an error (NVRTC missing, ...) switches the kernel to `reference` with a warning. Inside a CUDA
+  graph capture an unchecked kernel is never checked: the capture records the reference ops.
+
+  Args:
+    kernel: the fused kernel's name (the key of its check).
+    reference: the torch-op computation, a function of no arguments.
+    fused_fn: the fused computation, the same result.
+    fused: None as above; True or False forces one side.
+  """
+  if fused is not None:
+    return fused_fn() if fused else reference()
+  ok = fused_state(kernel, device)
+  if device.type != "cuda" or ok is False or (ok is None and torch.cuda.is_current_stream_capturing()):
+    return reference()
+  if ok:
+    return fused_fn()
+  ref = reference()
+  try:
+    ok, why = bool(torch.equal(fused_fn(), ref)), "its result differs from the torch ops'"
+  except Exception as e:  # NVRTC missing, ...
+    ok, why = False, f"{type(e).__name__}: {e}"
+  _fused_ok[(kernel, str(device))] = ok
+  if not ok:
+    log.warning("fused kernel %s unavailable on %s (%s); using torch ops", kernel, device, why)
+  return ref
 
 
 @functools.cache
-def _fused_fn(stream: int):
-  return torch.cuda.jiterator._create_jit_fn(_FUSED_BITS.format(stream=int(stream)))
+def jit_fn(source: str):
+  """A `torch.cuda.jiterator` elementwise function from its C++ source (compiled on first call)."""
+  return torch.cuda.jiterator._create_jit_fn(source)
 
 
 @functools.cache
@@ -119,38 +157,20 @@ def _index(n: int, device: torch.device) -> torch.Tensor:
   return torch.arange(n, device=device, dtype=torch.int64)[None, :]
 
 
-def _bits_torch(seed, stream, counter, n):
-  return _bits(key(seed, stream, counter), n)
-
-
 def draw_bits(seed: torch.Tensor, stream: int, counter, n: int, fused: bool | None = None) -> torch.Tensor:
   """`_bits(key(seed, stream, counter), n)`: [P, n] int64 holding uniform 32-bit integers.
 
   Args:
-    fused: None picks the fused kernel on CUDA once checked (and never checks inside a CUDA graph
-      capture: a capture before the first eager draw records the torch ops); True forces it.
+    fused: None: the fused kernel on CUDA once checked (`checked`); True or False forces a side.
   """
   dev = seed.device
-  if fused is None:
-    ok = _fused_ok.get(str(dev))
-    if dev.type != "cuda" or ok is False or (ok is None and torch.cuda.is_current_stream_capturing()):
-      return _bits_torch(seed, stream, counter, n)
-    if ok is None:
-      ref = _bits_torch(seed, stream, counter, n)
-      try:
-        got = draw_bits(seed, stream, counter, n, fused=True)
-        _fused_ok[str(dev)] = bool(torch.equal(got, ref))
-        why = "its bits differ from the torch ops'"
-      except Exception as e:  # NVRTC missing, ...
-        _fused_ok[str(dev)], why = False, f"{type(e).__name__}: {e}"
-      if not _fused_ok[str(dev)]:
-        log.warning("fused random bits unavailable on %s (%s); using torch ops", dev, why)
-      return ref
-  elif not fused:
-    return _bits_torch(seed, stream, counter, n)
-  seed = seed.to(torch.int64).reshape(-1, 1)
-  counter = torch.as_tensor(counter, dtype=torch.int64, device=dev).reshape(-1, 1).expand_as(seed)
-  return _fused_fn(int(stream))(seed, counter, _index(n, dev))
+
+  def fused_fn():
+    s = seed.to(torch.int64).reshape(-1, 1)
+    c = torch.as_tensor(counter, dtype=torch.int64, device=dev).reshape(-1, 1).expand_as(s)
+    return jit_fn(_FUSED_BITS.format(stream=int(stream)))(s, c, _index(n, dev))
+
+  return checked("bits", dev, lambda: _bits(key(seed, stream, counter), n), fused_fn, fused)
 
 
 def _padded(n: int) -> int:

@@ -36,6 +36,8 @@ from collections.abc import Sequence
 
 import torch
 
+from bitterwarp.trainer import prng
+
 _START = 1  # the slot starts a transition
 _TERMINATED = 2  # that transition ended in a terminal state (no bootstrap)
 _M32 = 0xFFFFFFFF
@@ -61,7 +63,27 @@ def _pcg(x: torch.Tensor) -> torch.Tensor:
   return (word >> 22) ^ word
 
 
-def hash_u32(seeds: torch.Tensor, counter: torch.Tensor | int, n: int) -> torch.Tensor:
+# `hash_u32` in one elementwise kernel over (seed [P, 1], counter [1, 1], j [1, n]): the same uint32
+# arithmetic as `_pcg`, so the same bits (checked on first use per device, `prng.checked`).
+_FUSED_HASH = r"""
+template <typename T> T bw_replay_hash(T seed, T counter, T j) {
+  auto pcg = [](unsigned int x) -> unsigned int {
+    unsigned int state = x * 747796405u + 2891336453u;
+    unsigned int word = ((state >> ((state >> 28) + 4)) ^ state) * 277803737u;
+    return (word >> 22) ^ word;
+  };
+  unsigned int s_lo = (unsigned int)seed, s_hi = (unsigned int)(seed >> 32);
+  unsigned int c_lo = (unsigned int)counter, c_hi = (unsigned int)(counter >> 32);
+  unsigned int k1 = pcg(pcg(pcg(pcg(s_lo) ^ s_hi) ^ c_lo) ^ c_hi);
+  unsigned int k2 = pcg(pcg(pcg(pcg(s_hi ^ 0x5BD1E995u) ^ s_lo) ^ pcg(c_lo ^ 0x68E31DA4u)) ^ c_hi);
+  return (T)pcg(pcg(k1 ^ (unsigned int)j) ^ k2);
+}
+"""
+
+
+def hash_u32(
+  seeds: torch.Tensor, counter: torch.Tensor | int, n: int, fused: bool | None = None
+) -> torch.Tensor:
   """n pseudo-random 32-bit integers per row, keyed by (seed, counter).
 
   Two independent 32-bit PCG chains give each (seed, counter) a 64-bit key, so keys of a long run
@@ -71,12 +93,24 @@ def hash_u32(seeds: torch.Tensor, counter: torch.Tensor | int, n: int) -> torch.
     seeds: per-agent seeds (P,) int64 (any value; all 64 bits are used).
     counter: a non-negative draw counter, an int or a 0-d int64 tensor (graph-friendly).
     n: number of draws per agent.
+    fused: None: on CUDA, one fused kernel once checked equal to the torch ops (`prng.checked`);
+      True or False forces a side.
 
   Returns:
     (P, n) int64 with values in [0, 2^32).
   """
   seeds = seeds.to(torch.int64)
   c = torch.as_tensor(counter, dtype=torch.int64, device=seeds.device)
+
+  def fused_fn():
+    j = prng._index(n, seeds.device)
+    return prng.jit_fn(_FUSED_HASH)(seeds.reshape(-1, 1), c.reshape(1, 1), j)
+
+  return prng.checked("replay_hash", seeds.device, lambda: _hash_u32(seeds, c, n), fused_fn, fused)
+
+
+def _hash_u32(seeds: torch.Tensor, c: torch.Tensor, n: int) -> torch.Tensor:
+  """`hash_u32` in torch ops: seeds (P,) and c (0-d) int64."""
   c_lo, c_hi = c & _M32, (c >> 32) & _M32
   s_lo, s_hi = seeds & _M32, (seeds >> 32) & _M32
   k1 = _pcg(_pcg(_pcg(s_lo) ^ s_hi) ^ c_lo)
