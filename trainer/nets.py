@@ -225,10 +225,10 @@ def expand_members(x: torch.Tensor, members: int) -> torch.Tensor:
   return x.unsqueeze(1).expand(P, members, *x.shape[1:]).reshape(P * members, *x.shape[1:])
 
 
-def per_agent_sq_norm(tensors, P: int) -> torch.Tensor:
-  """Sum of squares over all tensors, per agent: [P]. Tensors lead with P * members."""
-  total = None
-  for t in tensors:
-    s = t.reshape(P, -1).pow(2).sum(dim=1)
-    total = s if total is None else total + s
-  return total
+def per_agent_norm(tensors, P: int) -> torch.Tensor:
+  """Euclidean norm over all tensors together, per agent: [P]. Tensors lead with P * members.
+
+  One concatenation and one row reduction (on CUDA, two launches for any number of tensors).
+  """
+  flat = torch.cat([t.reshape(P, -1) for t in tensors], dim=1)
+  return torch.linalg.vector_norm(flat, dim=1)

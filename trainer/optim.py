@@ -22,7 +22,7 @@ from collections.abc import Sequence
 
 import torch
 
-from bitterwarp.trainer.nets import per_agent_sq_norm
+from bitterwarp.trainer.nets import per_agent_norm
 
 
 @dataclasses.dataclass
@@ -179,7 +179,7 @@ class GradStep:
 
   def __call__(self, loss_fn, params, P: int):
     loss, aux, g = _grads(loss_fn, params)
-    return loss, aux, g, torch.sqrt(per_agent_sq_norm(g.values(), P))
+    return loss, aux, g, per_agent_norm(g.values(), P)
 
 
 class SamStep:
@@ -194,7 +194,7 @@ class SamStep:
 
   def __call__(self, loss_fn, params, P: int):
     loss, aux, g = _grads(loss_fn, params)
-    norm = torch.sqrt(per_agent_sq_norm(g.values(), P))
+    norm = per_agent_norm(g.values(), P)
     scale = self.rho / (norm + 1e-12)  # [P]
     saved = {k: p.detach().clone() for k, p in params.items()}
     with torch.no_grad():
