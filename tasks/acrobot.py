@@ -76,7 +76,7 @@ class Acrobot(DMCTask):
     self.margin = 0.0 if task == "swingup_sparse" else 1.0
 
   def prepare(self, world):
-    self.joints = JointTable(self.mj_model(), world.device)
+    self.keep(world, joints=JointTable(self.mj_model(), world.device))
 
   def observe(self, world):
     d = world.d
@@ -98,4 +98,4 @@ class Acrobot(DMCTask):
     )
 
   def sample_initial(self, world, slots, offset):
-    sample_randomized_joints(world, self.joints, slots, offset)
+    sample_randomized_joints(world, self.kept(world).joints, slots, offset)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import types
+import weakref
 
 import mujoco
 import warp as wp
@@ -73,7 +75,24 @@ class Task:
     raise NotImplementedError
 
   def prepare(self, world) -> None:
-    """Allocates the task's own per-world buffers and constants on the world's device."""
+    """Allocates the task's own per-world buffers and constants on the world's device (`keep`)."""
+
+  def keep(self, world, **items) -> types.SimpleNamespace:
+    """Stores what `prepare` made for `world` (its buffers, constants on its device); `kept` reads it.
+
+    A task object serves several worlds (the trainer's training, validation and evaluation worlds),
+    so nothing per world or per device may live in a plain task attribute: the next world's
+    `prepare` would replace it while this world's captured CUDA graph still holds the old arrays'
+    addresses (2026-12-13, on the GPU: an illegal memory access in the trainer's first step).
+    """
+    store = self.__dict__.setdefault("_kept", weakref.WeakKeyDictionary())
+    ns = store.setdefault(world, types.SimpleNamespace())
+    ns.__dict__.update(items)
+    return ns
+
+  def kept(self, world) -> types.SimpleNamespace:
+    """What `prepare` kept for `world` (`keep`); a world's initial-state pool shares its world's."""
+    return self._kept[getattr(world, "world", world)]
 
   def observe(self, world) -> None:
     raise NotImplementedError

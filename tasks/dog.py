@@ -262,21 +262,24 @@ class Dog(DMCTask):
     mjm = self.mj_model()
     dev = world.device
     contacts.install(world)  # C MuJoCo's plane-capsule frames and plane-box corners
-    self._hinge_qposadr = wp.array(self.hinge_qposadr, dtype=int, device=dev)
-    self._hinge_dofadr = wp.array(self.hinge_dofadr, dtype=int, device=dev)
-    self._sensor_index = wp.array(self.sensor_index, dtype=int, device=dev)
-    self._qpos0 = wp.array(mjm.qpos0.astype(np.float32), dtype=float, device=dev)
-    self._ctrlrange = wp.array(mjm.actuator_ctrlrange.astype(np.float32), dtype=float, device=dev)
+    self.keep(
+      world,
+      hinge_qposadr=wp.array(self.hinge_qposadr, dtype=int, device=dev),
+      hinge_dofadr=wp.array(self.hinge_dofadr, dtype=int, device=dev),
+      sensor_index=wp.array(self.sensor_index, dtype=int, device=dev),
+      qpos0=wp.array(mjm.qpos0.astype(np.float32), dtype=float, device=dev),
+      ctrlrange=wp.array(mjm.actuator_ctrlrange.astype(np.float32), dtype=float, device=dev),
+    )
 
   def observe(self, world):
-    d = world.d
+    d, k = world.d, self.kept(world)
     wp.launch(
       _observe,
       dim=world.nworld,
       inputs=[
-        self._hinge_qposadr,
-        self._hinge_dofadr,
-        self._sensor_index,
+        k.hinge_qposadr,
+        k.hinge_dofadr,
+        k.sensor_index,
         self.bodies,
         self.linvel_adr,
         d.qpos,
@@ -311,12 +314,13 @@ class Dog(DMCTask):
     )
 
   def sample_initial(self, world, slots, offset):
+    k = self.kept(world)
     wp.launch(
       _initial,
       dim=world.nworld,
       inputs=[
-        self._qpos0,
-        self._ctrlrange,
+        k.qpos0,
+        k.ctrlrange,
         self.root_qposadr,
         world.seed,
         offset,

@@ -90,7 +90,7 @@ class Hopper(DMCTask):
     self.speed_adr = self.sensor_adr("torso_subtreelinvel")
 
   def prepare(self, world):
-    self.joints = JointTable(self.mj_model(), world.device)
+    self.keep(world, joints=JointTable(self.mj_model(), world.device))
 
   def observe(self, world):
     d = world.d
@@ -113,4 +113,4 @@ class Hopper(DMCTask):
     )
 
   def sample_initial(self, world, slots, offset):
-    sample_randomized_joints(world, self.joints, slots, offset)
+    sample_randomized_joints(world, self.kept(world).joints, slots, offset)

@@ -219,14 +219,17 @@ class Humanoid(DMCTask):
   def prepare(self, world):
     mjm = self.mj_model()
     contacts.install(world)  # C MuJoCo's plane-capsule friction frames
-    self.joints = JointTable(mjm, world.device)
     with wp.ScopedDevice(world.device):
-      # Scratch worlds for the rejection sampler: only kinematics and collision run on them, so
-      # one constraint row suffices; contacts get the world's per-world budget.
-      self._scratch = mjw.make_data(mjm, nworld=world.nworld, nconmax=world.nconmax, njmax=1)
-      self._pending = wp.zeros(world.nworld, dtype=bool)
-      self._ncon = wp.zeros(world.nworld, dtype=int)
-      self._npending = wp.zeros(1, dtype=int)
+      self.keep(
+        world,
+        joints=JointTable(mjm, world.device),
+        # Scratch worlds for the rejection sampler: only kinematics and collision run on them, so
+        # one constraint row suffices; contacts get the world's per-world budget.
+        scratch=mjw.make_data(mjm, nworld=world.nworld, nconmax=world.nconmax, njmax=1),
+        pending=wp.zeros(world.nworld, dtype=bool),
+        ncon=wp.zeros(world.nworld, dtype=int),
+        npending=wp.zeros(1, dtype=int),
+      )
 
   def observe(self, world):
     d = world.d
@@ -280,8 +283,9 @@ class Humanoid(DMCTask):
       RuntimeError: if the scratch contact buffer overflowed, or slots are still pending after
         MAX_ATTEMPTS passes.
     """
-    t, s, m = self.joints, self._scratch, world.m
-    wp.copy(self._pending, slots)
+    k = self.kept(world)
+    t, s, m = k.joints, k.scratch, world.m
+    wp.copy(k.pending, slots)
     npending = int(slots.numpy().sum())
     passes = proposals = 0
     while npending > 0:
@@ -303,7 +307,7 @@ class Humanoid(DMCTask):
           world.seed,
           offset,
           passes,
-          self._pending,
+          k.pending,
           world.episode,
           world.rng_key,
         ],
@@ -312,13 +316,13 @@ class Humanoid(DMCTask):
       )
       mjw.kinematics(m, s)
       mjw.collision(m, s)
-      contacts_per_world(s, self._ncon)
-      self._npending.zero_()
+      contacts_per_world(s, k.ncon)
+      k.npending.zero_()
       wp.launch(
         _accept,
         dim=world.nworld,
-        inputs=[self._ncon, s.qpos],
-        outputs=[self._pending, world.pool_qpos, world.pool_qvel, world.pool_act, self._npending],
+        inputs=[k.ncon, s.qpos],
+        outputs=[k.pending, world.pool_qpos, world.pool_qvel, world.pool_act, k.npending],
         device=world.device,
       )
       nacon = int(s.nacon.numpy()[0])
@@ -327,6 +331,6 @@ class Humanoid(DMCTask):
           f"{self.spec.name}: initial-state contact check overflowed ({nacon} contacts > "
           f"naconmax {s.naconmax}); raise nconmax"
         )
-      npending = int(self._npending.numpy()[0])
+      npending = int(k.npending.numpy()[0])
       passes += 1
     self.last_passes, self.last_proposals = passes, proposals

@@ -480,6 +480,10 @@ class MetaWorldTask(Task):
     self.obs_low, self.obs_high = low, high
     self.obj_src = np.array([self._obj_src(o) for o in self.OBJECTS], dtype=np.int32).reshape(-1, 4)
     self._buffers: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+    # Constant arrays per device, made once: a world's captured CUDA graph holds their addresses,
+    # so a later world of the same task must not replace them (2026-12-13: illegal memory access
+    # on the GPU when the trainer built its validation and evaluation worlds).
+    self._consts: dict[str, dict[str, wp.array]] = {}
 
   # -- model facts -----------------------------------------------------------------------------
 
@@ -525,22 +529,28 @@ class MetaWorldTask(Task):
 
   def prepare(self, world) -> None:
     dev = world.device
-    m = self.model
     nrand = len(self.RAND_LOW)
     self._buffers[world] = Buffers(world.nworld, nrand, len(self.EP_FIELDS), dev, is_reset=False)
     self._buffers[world.pool] = Buffers(world.nworld, nrand, len(self.EP_FIELDS), dev, is_reset=True)
-    s = self.settled
+    if str(dev) not in self._consts:  # once per device: captured graphs of other worlds hold them
+      self._consts[str(dev)] = self._constants(dev)
+
+  def _constants(self, dev) -> dict[str, wp.array]:
+    """The task's constant arrays on one device (the settled hand state, ranges, object sources)."""
+    m, s = self.model, self.settled
     f32 = lambda x: np.asarray(x, dtype=np.float32)  # noqa: E731
-    self.c_settled_qpos = wp.array(f32(s.qpos), dtype=float, device=dev)
-    self.c_settled_qvel = wp.array(f32(s.qvel), dtype=float, device=dev)
-    self.c_settled_qacc_warmstart = wp.array(f32(s.qacc_warmstart), dtype=float, device=dev)
-    self.c_settled_mocap_pos = wp.array(f32(s.mocap_pos).reshape(m.nmocap, 3), dtype=wp.vec3, device=dev)
-    self.c_settled_mocap_quat = wp.array(f32(s.mocap_quat).reshape(m.nmocap, 4), dtype=wp.quat, device=dev)
-    self.c_rand_low = wp.array(f32(self.RAND_LOW), dtype=float, device=dev)
-    self.c_rand_high = wp.array(f32(self.RAND_HIGH), dtype=float, device=dev)
-    self.c_obs_low = wp.array(f32(self.obs_low), dtype=float, device=dev)
-    self.c_obs_high = wp.array(f32(self.obs_high), dtype=float, device=dev)
-    self.c_obj_src = wp.array(self.obj_src, dtype=int, device=dev)
+    return {
+      "settled_qpos": wp.array(f32(s.qpos), dtype=float, device=dev),
+      "settled_qvel": wp.array(f32(s.qvel), dtype=float, device=dev),
+      "settled_qacc_warmstart": wp.array(f32(s.qacc_warmstart), dtype=float, device=dev),
+      "settled_mocap_pos": wp.array(f32(s.mocap_pos).reshape(m.nmocap, 3), dtype=wp.vec3, device=dev),
+      "settled_mocap_quat": wp.array(f32(s.mocap_quat).reshape(m.nmocap, 4), dtype=wp.quat, device=dev),
+      "rand_low": wp.array(f32(self.RAND_LOW), dtype=float, device=dev),
+      "rand_high": wp.array(f32(self.RAND_HIGH), dtype=float, device=dev),
+      "obs_low": wp.array(f32(self.obs_low), dtype=float, device=dev),
+      "obs_high": wp.array(f32(self.obs_high), dtype=float, device=dev),
+      "obj_src": wp.array(self.obj_src, dtype=int, device=dev),
+    }
 
   def state_arrays(self, world) -> dict[str, wp.array]:
     return self.buffers(world).arrays()
@@ -572,15 +582,16 @@ class MetaWorldTask(Task):
   def observe(self, world) -> None:
     d = world.d
     b = self.buffers(world)
+    c = self._consts[str(world.device)]
     wp.launch(
       _observe,
       dim=world.nworld,
       inputs=[
         self.hand_body,
         self.claw_bodies,
-        self.c_obj_src,
-        self.c_obs_low,
-        self.c_obs_high,
+        c["obj_src"],
+        c["obs_low"],
+        c["obs_high"],
         d.xpos,
         d.xquat,
         d.xmat,
@@ -596,17 +607,18 @@ class MetaWorldTask(Task):
   def sample_initial(self, world, slots, offset) -> None:
     p = world.pool.d
     b = self.buffers(world.pool)
+    c = self._consts[str(world.device)]
     wp.launch(
       _settled_initial,
       dim=world.nworld,
       inputs=[
-        self.c_settled_qpos,
-        self.c_settled_qvel,
-        self.c_settled_qacc_warmstart,
-        self.c_settled_mocap_pos,
-        self.c_settled_mocap_quat,
-        self.c_rand_low,
-        self.c_rand_high,
+        c["settled_qpos"],
+        c["settled_qvel"],
+        c["settled_qacc_warmstart"],
+        c["settled_mocap_pos"],
+        c["settled_mocap_quat"],
+        c["rand_low"],
+        c["rand_high"],
         float(self.REJECT_DIST),
         world.seed,
         offset,

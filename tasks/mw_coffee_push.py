@@ -186,9 +186,10 @@ class CoffeePush(mw.MetaWorldTask):
   def prepare(self, world) -> None:
     super().prepare(world)
     dev = world.device
-    self.c_machine_geoms = wp.array(self.machine_geoms, dtype=int, device=dev)
-    self.c_machine_geom_offset = wp.array(
-      self.machine_geom_offset.astype(np.float32), dtype=wp.vec3, device=dev
+    self.keep(
+      world,
+      machine_geoms=wp.array(self.machine_geoms, dtype=int, device=dev),
+      machine_geom_offset=wp.array(self.machine_geom_offset.astype(np.float32), dtype=wp.vec3, device=dev),
     )
     # The world's table is the model's; the pool's holds each slot's next episode.
     self.buffers(world).body_pos = world.m.body_pos
@@ -203,10 +204,11 @@ class CoffeePush(mw.MetaWorldTask):
 
   def apply_action(self, world) -> None:
     super().apply_action(world)
+    k = self.kept(world)
     wp.launch(
       _machine_geoms,
       dim=(world.nworld, self.machine_geoms.size),
-      inputs=[self.machine_body, world.m.body_pos, self.c_machine_geoms, self.c_machine_geom_offset],
+      inputs=[self.machine_body, world.m.body_pos, k.machine_geoms, k.machine_geom_offset],
       outputs=[world.d.geom_xpos],
       device=world.device,
     )

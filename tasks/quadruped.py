@@ -309,30 +309,33 @@ class Quadruped(DMCTask):
     mjm = self.mj_model()
     contacts.install(world)  # C MuJoCo's plane-capsule friction frames
     with wp.ScopedDevice(world.device):
-      self._hinge_qposadr_wp = wp.array(self._hinge_qposadr, dtype=int)
-      self._hinge_dofadr_wp = wp.array(self._hinge_dofadr, dtype=int)
-      self._imu_adr_wp = wp.array(self._imu_adr, dtype=int)
-      self._ft_adr_wp = wp.array(self._ft_adr, dtype=int)
-      self._qpos0 = wp.array(mjm.qpos0.astype(np.float32), dtype=float)
-      # Scratch worlds for the height search, separate from the world's Data: it starts inside
-      # the floor on purpose, and its buffer counters never reach the world's overflow checks.
-      # Only kinematics and collision run on it, so one constraint row suffices.
-      self._scratch = mjw.make_data(mjm, nworld=world.nworld, nconmax=self.search_nconmax, njmax=1)
-      self._pending = wp.zeros(world.nworld, dtype=bool)
-      self._level = wp.zeros(world.nworld, dtype=int)
-      self._ncon = wp.zeros(world.nworld, dtype=int)
-      self._status = wp.zeros(3, dtype=int)
+      self.keep(
+        world,
+        hinge_qposadr=wp.array(self._hinge_qposadr, dtype=int),
+        hinge_dofadr=wp.array(self._hinge_dofadr, dtype=int),
+        imu_adr=wp.array(self._imu_adr, dtype=int),
+        ft_adr=wp.array(self._ft_adr, dtype=int),
+        qpos0=wp.array(mjm.qpos0.astype(np.float32), dtype=float),
+        # Scratch worlds for the height search, separate from the world's Data: it starts inside
+        # the floor on purpose, and its buffer counters never reach the world's overflow checks.
+        # Only kinematics and collision run on it, so one constraint row suffices.
+        scratch=mjw.make_data(mjm, nworld=world.nworld, nconmax=self.search_nconmax, njmax=1),
+        pending=wp.zeros(world.nworld, dtype=bool),
+        level=wp.zeros(world.nworld, dtype=int),
+        ncon=wp.zeros(world.nworld, dtype=int),
+        status=wp.zeros(3, dtype=int),
+      )
 
   def observe(self, world):
-    d = world.d
+    d, k = world.d, self.kept(world)
     wp.launch(
       _observe,
       dim=world.nworld,
       inputs=[
-        self._hinge_qposadr_wp,
-        self._hinge_dofadr_wp,
-        self._imu_adr_wp,
-        self._ft_adr_wp,
+        k.hinge_qposadr,
+        k.hinge_dofadr,
+        k.imu_adr,
+        k.ft_adr,
         self.velocimeter_adr,
         self.torso,
         d.qpos,
@@ -369,14 +372,15 @@ class Quadruped(DMCTask):
       RuntimeError: if a slot is still in contact MAX_HEIGHT_STEPS cm up, or the search needs
         more than MAX_PASSES passes (only with a far too small search_nconmax).
     """
-    s, m = self._scratch, world.m
+    k = self.kept(world)
+    s, m = k.scratch, world.m
     if not slots.numpy().any():
       return
     wp.launch(
       _draw_orientation,
       dim=world.nworld,
-      inputs=[self._qpos0, world.seed, offset, slots, world.episode, world.rng_key],
-      outputs=[world.pool_qpos, world.pool_qvel, world.pool_act, self._pending, self._level],
+      inputs=[k.qpos0, world.seed, offset, slots, world.episode, world.rng_key],
+      outputs=[world.pool_qpos, world.pool_qvel, world.pool_act, k.pending, k.level],
       device=world.device,
     )
     passes = overflow_passes = 0
@@ -384,23 +388,23 @@ class Quadruped(DMCTask):
       wp.launch(
         _place,
         dim=world.nworld,
-        inputs=[self._qpos0, self._pending, self._level, world.pool_qpos],
+        inputs=[k.qpos0, k.pending, k.level, world.pool_qpos],
         outputs=[s.qpos],
         device=world.device,
       )
       mjw.kinematics(m, s)
       mjw.collision(m, s)
-      contacts_per_world(s, self._ncon)
-      self._status.zero_()
+      contacts_per_world(s, k.ncon)
+      k.status.zero_()
       wp.launch(
         _advance,
         dim=world.nworld,
-        inputs=[s.naconmax, s.nacon, s.ncollision, self._ncon],
-        outputs=[self._pending, self._level, world.pool_qpos, self._status],
+        inputs=[s.naconmax, s.nacon, s.ncollision, k.ncon],
+        outputs=[k.pending, k.level, world.pool_qpos, k.status],
         device=world.device,
       )
       passes += 1
-      npending, ntoo_high, overflowed = (int(v) for v in self._status.numpy())
+      npending, ntoo_high, overflowed = (int(v) for v in k.status.numpy())
       overflow_passes += overflowed
       if npending == 0:
         break

@@ -129,7 +129,12 @@ def test_fused_random_bits_equal_torch_ops():
       assert torch.equal(got, ref), (stream, n)
   z = prng.normal(seeds, prng.Stream.ACT, counters, (256, 6))  # the default path, checked on use
   assert prng.fused_state("bits", "cuda:0") is True
-  assert torch.equal(z.cpu(), prng.normal(seeds.cpu(), prng.Stream.ACT, counters.cpu(), (256, 6)))
+  # The bits are the CPU's exactly; log/cos/sin of Box-Muller may differ in the last ulp between
+  # the devices (2026-12-13, H100: torch.equal failed here).
+  bits = prng.draw_bits(seeds, prng.Stream.ACT, counters, 64)
+  assert torch.equal(bits.cpu(), prng.draw_bits(seeds.cpu(), prng.Stream.ACT, counters.cpu(), 64))
+  z_cpu = prng.normal(seeds.cpu(), prng.Stream.ACT, counters.cpu(), (256, 6))
+  np.testing.assert_allclose(z.cpu().numpy(), z_cpu.numpy(), rtol=1e-5, atol=1e-6)
 
 
 def test_fused_replay_hash_equals_torch_ops():

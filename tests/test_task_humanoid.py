@@ -116,7 +116,8 @@ def test_contact_count_matches_c(task):
   """The sampler's per-world contact count is C's ncon, proposal by proposal."""
   n = 256
   world = World(task, n, device="cpu", seed=5)
-  s, t = task._scratch, task.joints
+  k = task.kept(world)
+  s, t = k.scratch, k.joints
   pending = wp.ones(n, dtype=bool, device=world.device)
   wp.launch(
     humanoid_mod._propose,

@@ -128,7 +128,7 @@ def test_search_is_exact_under_overflow(task):
   ref = ref_world.pool_qpos.numpy()
   small = tasks.make(NAME, search_nconmax=8)  # embedded at z = 0 each world has ~21 contacts
   world = World(small, n, device="cpu", seed=9)
-  assert small._scratch.naconmax == 8 * n
+  assert small.kept(world).scratch.naconmax == 8 * n
   np.testing.assert_array_equal(world.pool_qpos.numpy(), ref)
   assert small.last_overflow_passes > 0 and task.last_overflow_passes == 0
 

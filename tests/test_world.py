@@ -212,3 +212,47 @@ def test_state_dict_resume_after_reset_bit_exact_with_weld():
     assert torch.equal(b.torch.obs, a.torch.obs) and torch.equal(b.torch.reward, a.torch.reward)
     np.testing.assert_array_equal(b.d.qpos.numpy(), a.d.qpos.numpy())
     np.testing.assert_array_equal(b.d.qvel.numpy(), a.d.qvel.numpy())
+
+
+def _task_arrays(task) -> dict[str, int]:
+  """Addresses of the task's array attributes, and of its attributes' arrays (a joint table)."""
+  out = {}
+  for k, v in vars(task).items():
+    if isinstance(v, wp.array):
+      out[k] = v.ptr
+    elif hasattr(v, "__dict__") and not isinstance(v, type):
+      out.update({f"{k}.{j}": a.ptr for j, a in vars(v).items() if isinstance(a, wp.array)})
+  return out
+
+
+@pytest.mark.parametrize(
+  "name",
+  [
+    "cartpole-swingup",
+    "hopper-hop",
+    "acrobot-swingup",
+    "humanoid-walk",
+    "quadruped-run",
+    "dog-run",
+    "mw-reach",
+  ],
+)
+def test_worlds_sharing_a_task_keep_their_own_arrays(name, device):
+  """The trainer builds its training, validation and evaluation worlds from one task object. A
+  later world's `prepare` must leave every array an earlier world uses in place (a captured CUDA
+  graph holds their addresses: replacing them was an illegal memory access on the GPU), and the
+  first world steps exactly as it would alone."""
+  task = tasks.make(name)
+  first = World(task, 3, device=device, seed=7)
+  before = _task_arrays(task)
+  kept = dict(vars(task.kept(first))) if "_kept" in vars(task) else {}
+  World(task, 5, device=device, seed=8)
+  assert _task_arrays(task) == before, "a task attribute array was replaced by the second world"
+  if kept:
+    assert vars(task.kept(first)) == kept
+  alone = World(tasks.make(name), 3, device=device, seed=7)
+  for step in range(4):
+    a = _fixed_actions(step, 3, first.spec.act_dim).to(first.torch.actions.device)
+    first.step(a)
+    alone.step(a)
+  np.testing.assert_array_equal(first.torch.obs.cpu().numpy(), alone.torch.obs.cpu().numpy())

@@ -59,8 +59,9 @@ if [[ $1 == prep ]]; then
   want learner_dog && part learner_dog 40 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
     --kernels fused legacy --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
   # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
-  want profile_dog && part profile_dog 90 python -m tools.profile --device cuda:0 --task dog-run --nworld 4096 --top 15 \
-    --out $R/profile_dog-run.json | tail -22 | tee $R/profile_dog.log
+  # (90 s at 4096 worlds printed nothing twice: 1024 worlds, fewer rounds, progress lines kept)
+  want profile_dog && part profile_dog 90 python -m tools.profile --device cuda:0 --task dog-run --nworld 1024 \
+    --steps 3 --repeats 3 --warmup 2 --top 15 --out $R/profile_dog-run.json | tail -30 | tee $R/profile_dog.log
   want stress_dog_trot && part stress_dog_trot 90 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
     --out $R/stress_dog_trot.json | tail -4
   # Training probes: 16 configs x 5 seeds on hopper-hop (stacked), and the learner issue's latency

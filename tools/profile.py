@@ -189,16 +189,25 @@ def aggregate(rounds: Sequence[Sequence[tuple[str, str, float]]], steps: int, st
 # ---------------------------------------------------------------------------------------------
 
 
+def _progress(t0: float, what: str) -> None:
+  """A line on stderr per phase, so a run cut short by a time limit still says where it was."""
+  print(f"[profile {time.perf_counter() - t0:7.1f} s] {what}", file=sys.stderr, flush=True)
+
+
 def profile_step(cfg: Config, argv: Sequence[str] | None = None) -> dict:
   """Profiles `cfg.steps` uncaptured env steps; returns the per-kernel table and step times."""
+  start = time.perf_counter()
   device = bench.resolve_device(cfg.device)
   nworld = cfg.nworld or (CUDA_NWORLD if device.is_cuda else CPU_NWORLD)
   steps = max(cfg.steps, 1)
   task = task_registry.make(cfg.task)
   world = world_lib.World(task, nworld, device=device.alias, seed=cfg.seed, capture=False)
   world.sync_every = 1 << 62  # the periodic host sync is not part of the kernel table
+  _progress(start, f"uncaptured world of {nworld} built")
   bench.step_env(world, cfg.warmup)
+  _progress(start, f"{cfg.warmup} warm-up steps")
   step_ms = 1e3 * bench.median_seconds(lambda: bench.step_env(world, steps), cfg.repeats, device) / steps
+  _progress(start, f"uncaptured step {step_ms:.1f} ms")
 
   # rounds: per round, (name, kind, ms) records; clocks: per round, the step time in the
   # table's clock (CPU: thread CPU time; CUDA: wall); walls: per round, wall time.
@@ -229,6 +238,7 @@ def profile_step(cfg: Config, argv: Sequence[str] | None = None) -> dict:
         {"name": n, "cat": k, "ph": "X", "ts": 1e6 * (t - t0), "dur": 1e6 * dt, "pid": 0, "tid": 0}
         for n, k, t, dt, _ in timer.records
       ]
+    _progress(start, f"profiled round {len(rounds)}")
 
   if cfg.trace is not None:
     cfg.trace.parent.mkdir(parents=True, exist_ok=True)
@@ -246,6 +256,7 @@ def profile_step(cfg: Config, argv: Sequence[str] | None = None) -> dict:
     bench.step_env(world, cfg.warmup)
     t = bench.median_seconds(lambda: bench.step_env(world, steps), cfg.repeats, device)
     graph_step_ms = 1e3 * t / steps
+    _progress(start, f"captured step {graph_step_ms:.2f} ms")
     del world
 
   profiled_step_ms = 1e3 * statistics.median(clocks) / steps
