@@ -235,6 +235,28 @@ def test_ledger_settings_clash_and_kill_mid_transaction(tmp_path):
     led.close()
 
 
+def test_a_population_that_failed_runs_alone(tmp_path):
+  """Co-run populations share a CUDA context, which a fault ends for all of them: a retry gets a
+  worker of its own, and fresh populations are bundled without it."""
+  spec = _spec(configs=("none+none+none",), seeds=(0, 1, 2, 3), max_pop=1)
+  _, plans, _ = sweep.plan(spec, tmp_path)
+  led = _ledger(tmp_path)
+  try:
+    ids = led.add(spec, plans)
+    assert len(ids) == 4
+    mine = set(ids)
+    bundle = lambda: [p["pop_id"] for p in sweep._bundle(led, mine, {}, set(), 3)]  # noqa: E731
+    assert bundle() == ids[:3]
+    for pid in ids[:2]:  # both failed in one bundle (one poisoned context), back to pending
+      led.start(pid, "w")
+      assert not led.failure(pid, "AcceleratorError: CUDA error: an illegal memory access", 3)
+    assert bundle() == [ids[0]]
+    assert [p["pop_id"] for p in sweep._bundle(led, mine, {}, {ids[0]}, 3)] == [ids[1]]
+    assert [p["pop_id"] for p in sweep._bundle(led, mine, {}, {ids[0], ids[1]}, 3)] == ids[2:]
+  finally:
+    led.close()
+
+
 # ---------------------------------------------------------------------------------------------
 # Real sweeps
 # ---------------------------------------------------------------------------------------------

@@ -1461,10 +1461,7 @@ def run_sweep(
     while True:
       for slot in be.free_slots() if stop_at is None or time.time() < stop_at else []:
         bundle = []
-        while len(bundle) < be.corun:
-          p = _next(led, mine, busy_until, set(be.running()) | {b[0] for b in bundle})
-          if p is None:
-            break
+        for p in _bundle(led, mine, busy_until, set(be.running()), be.corun):
           task = {"pop_id": p["pop_id"], "train_config": json.loads(p["train_config"])}
           if stop_at is not None:
             task["stop_at"] = stop_at
@@ -1504,12 +1501,31 @@ def run_sweep(
     lock.release()
 
 
-def _next(led: Ledger, mine: set[str], busy_until: dict[str, float], running: set[str]):
+def _next(led: Ledger, mine: set[str], busy_until: dict[str, float], running: set[str], retries: bool = True):
   now = time.monotonic()
   for p in led.populations("pending"):
     if p["pop_id"] in mine and p["pop_id"] not in running and busy_until.get(p["pop_id"], 0) <= now:
-      return p
+      if retries or not p["failures"]:
+        return p
   return None
+
+
+def _bundle(led: Ledger, mine: set[str], busy_until: dict[str, float], running: set[str], corun: int) -> list:
+  """The next pending populations for one worker, at most `corun` of them.
+
+  A population that has failed before runs alone: co-run populations share one CUDA context, and
+  a fault such as an illegal memory access ends it for all of them (2026-12-13), so a retry in a
+  bundle would take its healthy partners down again.
+  """
+  bundle: list = []
+  while len(bundle) < corun:
+    p = _next(led, mine, busy_until, running | {b["pop_id"] for b in bundle}, retries=not bundle)
+    if p is None:
+      break
+    bundle.append(p)
+    if p["failures"]:
+      break
+  return bundle
 
 
 def _counts(led: Ledger, want: set[str]) -> dict[str, int]:
