@@ -133,3 +133,25 @@ def test_stacked_group_rejects_configs_of_another_builder():
   assert ln.n_agents == 3 and ln.critic_opt._per_agent is not None
   with pytest.raises(ValueError, match="3 agents"):
     ln.init_state([0, 1])
+
+
+def test_compiled_update_matches_eager():
+  """`torch.compile` of a stacked group's update (per-agent beta and weight decay): one graph with
+  no breaks, and every agent's tensors equal eager's to float rounding after a few updates."""
+  seeds = [3, 4]
+  group = [([(config.parse(n, SMALL), 2) for n in ("none+none+none", "cdq+wd+none")], seeds * 2)]
+  eager = sac.Population(group, OD, A)
+  compiled = sac.Population(group, OD, A, compile=True)
+  for step in range(3):
+    batch = _stack(seeds * 2, step)
+    s_e = eager.update([batch])[0]
+    s_c = compiled.update([batch])[0]
+    for k in s_e:
+      got, want = s_c[k].detach().numpy(), s_e[k].detach().numpy()
+      np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5, err_msg=f"{k}, step {step}")
+  for p in range(4):
+    a, b = _agent_tensors(eager.states[0], p), _agent_tensors(compiled.states[0], p)
+    for k in a:
+      got, want = b[k].detach().numpy(), a[k].detach().numpy()
+      np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5, err_msg=f"agent {p}: {k}")
+  assert not torch.equal(eager.states[0].critic["w0"], sac.Population(group, OD, A).states[0].critic["w0"])

@@ -30,7 +30,7 @@ import tyro
 from bitterwarp.trainer import config as config_lib
 from bitterwarp.trainer import graphs, prng
 from bitterwarp.trainer.replay import Replay
-from bitterwarp.trainer.sac import Learner
+from bitterwarp.trainer.sac import Learner, compiled_update
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,8 +61,9 @@ class Args:
   """Also time a plain single-agent SAC (nn.Linear, torch.optim.Adam(capturable=True), one CUDA
   graph), the reference for the P = 1 ratio."""
   kernels: tuple[str, ...] = ("fused",)
-  """"fused" (the fused random-bits kernel and multi-tensor Adam) and/or "legacy" (torch-op
-  hashing and one-tensor-at-a-time Adam, the same arithmetic): side by side in one run."""
+  """"fused" (the fused random-bits kernel and multi-tensor Adam), "legacy" (torch-op hashing and
+  one-tensor-at-a-time Adam, the same arithmetic) and/or "compiled" (the update through
+  `torch.compile`, `sac.compiled_update`; equal up to rounding): side by side in one run."""
   groups: tuple[int, ...] = (1,)
   """Numbers G of config groups of P agents each, updated in one step, each on its own CUDA stream (as the
   loop runs a mixed population): P x G agents per row."""
@@ -190,24 +191,27 @@ def bench_one(
   device = torch.device(args.device)
   torch.backends.cuda.matmul.allow_tf32 = precision == "tf32"
   torch.backends.cudnn.allow_tf32 = precision == "tf32"
-  prng.use_fused(kernels == "fused")
+  if kernels not in ("fused", "legacy", "compiled"):
+    raise ValueError(f"unknown kernels {kernels!r}: fused, legacy or compiled")
+  prng.use_fused(kernels != "legacy")
   parts, first = [], 0
   for spec, n in _group_specs(args, P, groups, stack):
     learner = Learner(spec, args.obs_dim, args.act_dim, device)
     for opt in (learner.actor_opt, learner.critic_opt, learner.alpha_opt):
-      opt.multi_tensor = kernels == "fused"
+      opt.multi_tensor = kernels != "legacy"
     seeds = list(range(first, first + n))
     first += n
     replay = Replay(n, 1, args.capacity, args.obs_dim, args.act_dim, seeds=seeds, device=device)
     _fill(replay, n, args.obs_dim, args.act_dim, device)
-    parts.append((learner, learner.init_state(seeds), replay))
+    update = compiled_update(learner) if kernels == "compiled" else learner.update
+    parts.append((update, learner.init_state(seeds), replay))
   groups = len(parts)
   streams = graphs.group_streams(device, groups)
   autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
-  def one(learner, state, replay):
+  def one(update, state, replay):
     with autocast:
-      learner.update(state, replay.sample(args.batch))
+      update(state, replay.sample(args.batch))
 
   def step():
     graphs.fork([functools.partial(one, *part) for part in parts], streams)

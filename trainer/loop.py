@@ -193,6 +193,9 @@ class TrainConfig:
   """On CUDA, replay the iteration's parts (acting, storing, each update) as CUDA graphs."""
   concurrent_groups: bool = True
   """On CUDA, run each config group's update and acting on its own stream (they overlap)."""
+  compile_update: bool = False
+  """Run each group's update through `torch.compile` (`sac.compiled_update`): far fewer kernel
+  launches on CUDA, results equal to eager up to float rounding (not bit for bit)."""
   stack_configs: bool = True
   """Stack configs of one `config.stack_key` into one learner group (same results per agent, far
   fewer kernel launches); False: one group per config."""
@@ -375,6 +378,7 @@ class Trainer:
       self.obs_dim,
       self.act_dim,
       self.device,
+      compile=cfg.compile_update,
     )
     ep_len = cfg.episode_len or None
     # World random streams are keyed by (agent seed, world of the agent), not by position, so an

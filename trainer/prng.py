@@ -130,6 +130,8 @@ def checked(kernel: str, device: torch.device, reference, fused_fn, fused: bool 
   """
   if fused is not None:
     return fused_fn() if fused else reference()
+  if torch.compiler.is_compiling():  # traced by `torch.compile`: inductor fuses the torch ops itself
+    return reference()
   ok = fused_state(kernel, device)
   if device.type != "cuda" or ok is False or (ok is None and torch.cuda.is_current_stream_capturing()):
     return reference()

@@ -388,6 +388,23 @@ def _differ(parts) -> str:
   return ", ".join(name for i, (name, _) in enumerate(keys[0]) if len({k[i][1] for k in keys}) > 1)
 
 
+def compiled_update(learner: Learner):
+  """`learner.update` through `torch.compile` (inductor, one graph with no breaks).
+
+  The forward and backward passes, the optimizer steps and the random-number hashing of an update
+  are traced as one graph (`torch.autograd.grad` included), and inductor fuses its elementwise
+  chains. On CUDA that is far fewer kernel launches than eager's several hundred. Results equal
+  eager's to float rounding, not bit for bit. The first call compiles: about a minute on a CPU.
+  """
+  fn = torch.compile(learner.update, fullgraph=True, dynamic=False)
+
+  def update(state: SACState, batch: dict[str, torch.Tensor]):
+    with torch._dynamo.config.patch(trace_autograd_ops=True):
+      return fn(state, batch)
+
+  return update
+
+
 class Population:
   """Agents of several configurations: one `Learner` and `SACState` per group.
 
@@ -397,9 +414,10 @@ class Population:
     obs_dim: observation size.
     act_dim: action size.
     device: torch device.
+    compile: run each group's update through `compiled_update` (equal to eager up to rounding).
   """
 
-  def __init__(self, groups, obs_dim: int, act_dim: int, device="cpu"):
+  def __init__(self, groups, obs_dim: int, act_dim: int, device="cpu", compile: bool = False):
     self.learners, self.states = [], []
     for cfg, seeds in groups:
       if isinstance(cfg, str):
@@ -409,6 +427,7 @@ class Population:
       learner = Learner(cfg, obs_dim, act_dim, device)
       self.learners.append(learner)
       self.states.append(learner.init_state(seeds))
+    self._update = [compiled_update(ln) if compile else ln.update for ln in self.learners]
 
   def update(self, batches: Sequence[dict[str, torch.Tensor]], streams=None) -> list[dict[str, torch.Tensor]]:
     """One update of every group; batches[g] holds group g's [P_g, B, ...] tensors.
@@ -416,8 +435,8 @@ class Population:
     With `streams` (`graphs.group_streams`), each group's update runs on its own CUDA stream.
     """
     fns = [
-      functools.partial(lambda ln, st, b: ln.update(st, b)[1], ln, st, b)
-      for ln, st, b in zip(self.learners, self.states, batches, strict=True)
+      functools.partial(lambda up, st, b: up(st, b)[1], up, st, b)
+      for up, st, b in zip(self._update, self.states, batches, strict=True)
     ]
     return graphs.fork(fns, streams)
 
