@@ -32,6 +32,12 @@ want() { [[ -z $PARTS || " $PARTS " == *" $1 "* ]]; }  # PARTS="a b": run only t
 R=$OUT/res; mkdir -p $R  # everything but the cache goes back as one tarball (8 files at most)
 # Kernels compiled on this machine are newer than its first call's mark (set once per machine,
 # after unpack.sh restored the staged cache): EXPORT_CACHE=1 brings them back for the next stage.
+# Kernels a former session exported (warpcache-new.tar.xz.*, kept in .device/6 and carried):
+# restored once per machine, before the mark, on top of the staged cache.
+if [[ ! -e /tmp/cache_mark ]] && ls ../6/warpcache-new.tar.xz.* >/dev/null 2>&1; then
+  mkdir -p ~/.cache && cat ../6/warpcache-new.tar.xz.* | xz -d | tar -C ~/.cache -xf - \
+    && echo "restored exported kernels: $(ls ../6/warpcache-new.tar.xz.* | wc -l) piece(s)"
+fi
 [[ -e /tmp/cache_mark ]] || touch /tmp/cache_mark
 nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm --format=csv,noheader | tee $R/gpu.txt
 DMC="hopper-hop dog-run humanoid-walk quadruped-run acrobot-swingup humanoid-run dog-trot"
@@ -131,7 +137,9 @@ if [[ $1 == study ]]; then
     2>/dev/null | xz -T0 -3 > $OUT/$name.tar.xz); ls -la $OUT
 fi
 
-if [[ $1 == mw || -n $EXPORT_CACHE ]]; then  # kernels compiled here that the staged cache lacked
+# Kernels compiled here that the staged cache lacked: bring back warpcache-new.tar.xz.*, keep them
+# in .device/6 and carry that folder next time (restored above).
+if [[ $1 == mw || -n $EXPORT_CACHE ]]; then
   (cd ~/.cache && find warp -type f -newer /tmp/cache_mark | tar -cf - -T - | xz -T0 -6 \
     | split -b 15m -d - $OUT/warpcache-new.tar.xz.)
 fi
