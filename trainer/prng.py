@@ -155,7 +155,8 @@ def jit_fn(source: str):
 
 
 @functools.cache
-def _index(n: int, device: torch.device) -> torch.Tensor:
+def index_row(n: int, device: torch.device) -> torch.Tensor:
+  """[1, n] int64 0, 1, ..., n - 1 on a device (cached: a static input of the fused kernels)."""
   return torch.arange(n, device=device, dtype=torch.int64)[None, :]
 
 
@@ -170,7 +171,7 @@ def draw_bits(seed: torch.Tensor, stream: int, counter, n: int, fused: bool | No
   def fused_fn():
     s = seed.to(torch.int64).reshape(-1, 1)
     c = torch.as_tensor(counter, dtype=torch.int64, device=dev).reshape(-1, 1).expand_as(s)
-    return jit_fn(_FUSED_BITS.format(stream=int(stream)))(s, c, _index(n, dev))
+    return jit_fn(_FUSED_BITS.format(stream=int(stream)))(s, c, index_row(n, dev))
 
   return checked("bits", dev, lambda: _bits(key(seed, stream, counter), n), fused_fn, fused)
 

@@ -103,7 +103,7 @@ def hash_u32(
   c = torch.as_tensor(counter, dtype=torch.int64, device=seeds.device)
 
   def fused_fn():
-    j = prng._index(n, seeds.device)
+    j = prng.index_row(n, seeds.device)
     return prng.jit_fn(_FUSED_HASH)(seeds.reshape(-1, 1), c.reshape(1, 1), j)
 
   return prng.checked("replay_hash", seeds.device, lambda: _hash_u32(seeds, c, n), fused_fn, fused)
