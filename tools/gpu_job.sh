@@ -129,6 +129,8 @@ if [[ $1 == study ]]; then
   steps=$STEPS; rnd=$(( steps / 5 < 10000 ? steps / 5 : 10000 )); echo "study: $steps env steps per agent"
   sed -e "s/@STEPS@/$steps/" -e "s/@RANDOM@/$rnd/" -e "s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
     ${GRID:-docs/study/grid.toml.in} > $R/$name.toml
+  # COMPILE=1: every population's update through torch.compile (`compile_update`; not bit-exact)
+  [[ -n $COMPILE ]] && sed -i 's/^\[loop\]$/[loop]\ncompile_update = true/' $R/$name.toml
   python -m tools.sweep --spec $R/$name.toml --out $out --dry-run | tail -6
   part study $(( DEADLINE - 45 )) python -m tools.sweep --spec $R/$name.toml --out $out --corun ${CORUN:-4} \
     --stop-after $(( $(left) - 75 )) --no-progress
