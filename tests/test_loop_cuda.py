@@ -1,10 +1,11 @@
 """CUDA graphs and group streams change no number (skipped without CUDA).
 
-Two levels:
+Three levels (and the fused kernels' checks at the end):
 - The learner alone, on fixed batches: a population update replayed as a CUDA graph, with each
   group on its own stream, equals the eager update. Graph replays launch the same kernels, so the
   match is expected to be exact; the tolerance allows only for cuBLAS picking another algorithm
   on another stream.
+- The learner with `compile_update`, graphed with streams, against eager: equal to rounding.
 - The whole loop, three ways (eager; graphs; graphs and streams) on cartpole-swingup, a task
   without contacts. On the GPU mujoco_warp's contact and constraint assembly uses atomics, so
   the physics of a task with contacts need not repeat bit for bit from run to run, and a few
@@ -70,6 +71,48 @@ def test_learner_graph_and_streams_match_eager():
   for name, eager, graph in zip(CONFIGS, *out, strict=True):
     assert torch.isfinite(eager).all(), name
     np.testing.assert_allclose(graph.numpy(), eager.numpy(), rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+def test_compiled_update_graphed_with_streams_matches_eager():
+  """`compile_update` on CUDA: the inductor-compiled update of a stacked group and a LayerNorm
+  group, replayed as one CUDA graph with a stream per group, stays within rounding of eager."""
+  torch.backends.cuda.matmul.allow_tf32 = False
+  D, A, B = 7, 3, 64
+  sac = config.SACConfig(hidden=(64, 64), batch_size=B)
+  groups = [([(config.parse(c, sac), 2) for c in ("none+none+none", "cdq+wd+none")], [0, 1, 0, 1])]
+  groups.append((config.parse("none+ln+none", sac), [0, 1]))
+  gen = torch.Generator().manual_seed(1)
+  batches = [
+    [
+      {
+        "obs": torch.randn(n, B, D, generator=gen),
+        "action": torch.rand(n, B, A, generator=gen) * 2 - 1,
+        "reward": torch.randn(n, B, generator=gen),
+        "next_obs": torch.randn(n, B, D, generator=gen),
+        "terminated": (torch.rand(n, B, generator=gen) < 0.1).float(),
+      }
+      for n in (4, 2)
+    ]
+    for _ in range(3)
+  ]
+  out = []
+  for compiled in (False, True):
+    pop = Population(groups, D, A, "cuda", compile=compiled)
+    static = [{k: v.cuda() for k, v in b.items()} for b in batches[0]]
+    streams = graphs.group_streams("cuda", 2) if compiled else None
+    fn = functools.partial(pop.update, static, streams)
+    step = graphs.Graphed(fn, "cuda", enabled=compiled, name="update")
+    for i in range(8):
+      for dst, src in zip(static, batches[i % 3], strict=True):
+        for k, v in dst.items():
+          v.copy_(src[k])
+      step()
+    torch.cuda.synchronize()
+    assert step.graph is not None or not compiled, step.error
+    out.append(_flat(pop))
+  for g, (eager, comp) in enumerate(zip(*out, strict=True)):
+    assert torch.isfinite(eager).all(), g
+    np.testing.assert_allclose(comp.numpy(), eager.numpy(), rtol=1e-4, atol=1e-5, err_msg=f"group {g}")
 
 
 def _run(tmp_path, name, **kw):

@@ -52,7 +52,7 @@ if [[ $1 == prep ]]; then
   # per task, in sessions of their own (setsid) so they go on compiling between calls.
   mkdir -p /tmp/warm
   for t in ${WARM:-$MW}; do setsid nice -n 10 python -m tools.gpu_warm --tasks $t > /tmp/warm/$t.log 2>&1 < /dev/null & done
-  want cuda_tests && part cuda_tests 100 python -m pytest -q -p no:cacheprovider --tb=short tests/test_loop_cuda.py \
+  want cuda_tests && part cuda_tests 220 python -m pytest -q -p no:cacheprovider --tb=short tests/test_loop_cuda.py \
     | tee $R/cuda_tests.log | tail -25
   # Fused random bits + multi-tensor Adam vs the legacy kernels, side by side, hopper-sized nets;
   # then the study grid's 16 configs x 5 seeds, stacked (5 groups) and not (16); dog-sized P = 1
