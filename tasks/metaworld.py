@@ -480,10 +480,6 @@ class MetaWorldTask(Task):
     self.obs_low, self.obs_high = low, high
     self.obj_src = np.array([self._obj_src(o) for o in self.OBJECTS], dtype=np.int32).reshape(-1, 4)
     self._buffers: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-    # Constant arrays per device, made once: a world's captured CUDA graph holds their addresses,
-    # so a later world of the same task must not replace them (2026-12-13: illegal memory access
-    # on the GPU when the trainer built its validation and evaluation worlds).
-    self._consts: dict[str, dict[str, wp.array]] = {}
 
   # -- model facts -----------------------------------------------------------------------------
 
@@ -532,8 +528,7 @@ class MetaWorldTask(Task):
     nrand = len(self.RAND_LOW)
     self._buffers[world] = Buffers(world.nworld, nrand, len(self.EP_FIELDS), dev, is_reset=False)
     self._buffers[world.pool] = Buffers(world.nworld, nrand, len(self.EP_FIELDS), dev, is_reset=True)
-    if str(dev) not in self._consts:  # once per device: captured graphs of other worlds hold them
-      self._consts[str(dev)] = self._constants(dev)
+    self.keep(world, **self._constants(dev))  # per world (`Task.keep`): never replaced under a graph
 
   def _constants(self, dev) -> dict[str, wp.array]:
     """The task's constant arrays on one device (the settled hand state, ranges, object sources)."""
@@ -582,7 +577,7 @@ class MetaWorldTask(Task):
   def observe(self, world) -> None:
     d = world.d
     b = self.buffers(world)
-    c = self._consts[str(world.device)]
+    c = vars(self.kept(world))
     wp.launch(
       _observe,
       dim=world.nworld,
@@ -607,7 +602,7 @@ class MetaWorldTask(Task):
   def sample_initial(self, world, slots, offset) -> None:
     p = world.pool.d
     b = self.buffers(world.pool)
-    c = self._consts[str(world.device)]
+    c = vars(self.kept(world))
     wp.launch(
       _settled_initial,
       dim=world.nworld,
