@@ -5,6 +5,7 @@
 #          probes, one of which sizes the study (/tmp/probe.txt); PARTS="a b" picks parts
 #   bench  env step vs raw for the DMC tasks, learner rates, the RR-16 probe, profiles
 #   mw     (once the compiles are done) MetaWorld env bench and the overflow stress
+#   verify a short MetaWorld training run (the per-world task arrays), then the CUDA tests
 #   study  a time-boxed slice of the GPU study (docs/study/); repeat while the machine is warm
 # Each part is cut to the time left before DEADLINE seconds; results come back through $OUT.
 # Short calls: a machine taken back mid-call loses only that call (2026-12-13: twice).
@@ -86,6 +87,17 @@ if [[ $1 == prep ]]; then
   want probe_p80_rr2_unstacked && part probe_p80_rr2_unstacked 40 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2000 --eval-interval 2000 --name p80u --no-stack-configs $TRAIN | grep "^done" \
     | tee $R/probe_unstacked.txt
+fi
+
+if [[ $1 == verify ]]; then
+  # The per-world task arrays (Task.keep) on the GPU: a Trainer builds its training, validation
+  # and evaluation worlds from one task object, and session 4's MetaWorld run faulted in its first
+  # step. A short run of two configs x 2 seeds; then the CUDA tests if time is left.
+  want mw_train && part mw_train 240 python -m tools.train --task ${VERIFY_TASK:-mw-reach} \
+    --configs none+none+none none+sn+none --seeds 0 1 --total-steps 3000 --eval-interval 1500 --name verify \
+    $TRAIN 2>&1 | grep -v "^INFO absl" | tail -12 | tee $R/verify_train.log
+  want cuda_tests && part cuda_tests 220 python -m pytest -q -p no:cacheprovider --tb=short tests/test_loop_cuda.py \
+    | tee $R/cuda_tests.log | tail -25
 fi
 
 if [[ $1 == bench ]]; then
