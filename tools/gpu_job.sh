@@ -27,7 +27,7 @@ left() { echo $(( DEADLINE - ($(date +%s) - T0) )); }
 part() {  # part NAME MAX_SECONDS CMD... : runs CMD with min(MAX, time left) or skips it
   local name=$1 max=$2; shift 2; local l=$(left); local t=$(( l < max ? l : max ))
   if (( t < 15 )); then echo "[skip $name: ${l}s left]"; return; fi
-  echo "[t=$(( $(date +%s) - T0 ))s] $name (limit ${t}s)"; timeout $t "$@" 2>&1 | grep -v "$F"
+  echo "[t=$(( $(date +%s) - T0 ))s] $name (limit ${t}s)"; timeout -k 10 $t "$@" 2>&1 | grep -v "$F"
 }
 want() { [[ -z $PARTS || " $PARTS " == *" $1 "* ]]; }  # PARTS="a b": run only those parts of a mode
 R=$OUT/res; mkdir -p $R  # everything but the cache goes back as one tarball (8 files at most)
@@ -77,13 +77,14 @@ if [[ $1 == prep ]]; then
   want probe_p80_rr2 && part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
   cp /tmp/probe.txt $R/
-  want probe_p10 && part probe_p10 30 python -m tools.train --task hopper-hop --configs none+none+none \
+  # (30 s was too short in session 5: no "done" line; the build and capture alone take a while)
+  want probe_p10 && part probe_p10 90 python -m tools.train --task hopper-hop --configs none+none+none \
     --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 4000 --eval-interval 4000 --name p10 $TRAIN \
-    | grep "^done" | tee $R/probe_p10.txt
+    | grep "^done\|Error" | tee $R/probe_p10.txt
   # The same with the update through torch.compile (one group: one compile, about a minute).
   want probe_p10_compiled && part probe_p10_compiled 120 python -m tools.train --task hopper-hop \
     --configs none+none+none --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 4000 --eval-interval 4000 --name p10c \
-    --compile-update $TRAIN | grep "^done" | tee $R/probe_p10_compiled.txt
+    --compile-update $TRAIN | grep "^done\|Error" | tee $R/probe_p10_compiled.txt
   want probe_p80_rr2_unstacked && part probe_p80_rr2_unstacked 40 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2000 --eval-interval 2000 --name p80u --no-stack-configs $TRAIN | grep "^done" \
     | tee $R/probe_unstacked.txt

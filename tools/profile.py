@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import faulthandler
 import gc
 import json
 import pathlib
 import re
+import signal
 import statistics
 import sys
 import time
@@ -201,6 +203,7 @@ def profile_step(cfg: Config, argv: Sequence[str] | None = None) -> dict:
   nworld = cfg.nworld or (CUDA_NWORLD if device.is_cuda else CPU_NWORLD)
   steps = max(cfg.steps, 1)
   task = task_registry.make(cfg.task)
+  _progress(start, f"building an uncaptured world of {nworld}")
   world = world_lib.World(task, nworld, device=device.alias, seed=cfg.seed, capture=False)
   world.sync_every = 1 << 62  # the periodic host sync is not part of the kernel table
   _progress(start, f"uncaptured world of {nworld} built")
@@ -358,6 +361,8 @@ def main(argv: Sequence[str] | None = None) -> None:
   # Warp's init banner and module-load lines (log level INFO in 1.19) would mix into the table.
   wp.config.quiet = True
   wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+  # A run cut short by `timeout` (the GPU job's time boxes) prints where it was, then ends.
+  faulthandler.register(signal.SIGTERM, chain=True)
   cfg = tyro.cli(Config, args=argv, prog="bitterwarp-profile", description=__doc__.split("\n\n")[0])
   result = profile_step(cfg, argv)
   print(markdown(result, cfg.top))
