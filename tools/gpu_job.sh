@@ -67,9 +67,9 @@ if [[ $1 == prep ]]; then
   want learner_dog && part learner_dog 130 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
     --kernels fused legacy compiled --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
   # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
-  # (it printed nothing in 90 s three times, once at 1024 worlds: the uncaptured build is slow on
-  # the GPU; a SIGTERM now prints the Python stack, so a cut-short run says where it was)
-  want profile_dog && part profile_dog 90 python -m tools.profile --device cuda:0 --task dog-run --nworld 1024 \
+  # (session 5: the first uncaptured dog build in a process took 134 s on an H100, 7 s on a CPU;
+  # the whole profile took 140 s. A SIGTERM prints the Python stack: a cut-short run says where)
+  want profile_dog && part profile_dog 170 python -m tools.profile --device cuda:0 --task dog-run --nworld 1024 \
     --steps 3 --repeats 3 --warmup 2 --top 15 --out $R/profile_dog-run.json | tail -30 | tee $R/profile_dog.log
   want stress_dog_trot && part stress_dog_trot 90 python -m tools.stress --device cuda:0 --episodes 1000 --tasks dog-trot \
     --out $R/stress_dog_trot.json | tail -4
