@@ -361,8 +361,10 @@ def main(argv: Sequence[str] | None = None) -> None:
   # Warp's init banner and module-load lines (log level INFO in 1.19) would mix into the table.
   wp.config.quiet = True
   wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
-  # A run cut short by `timeout` (the GPU job's time boxes) prints where it was, then ends.
-  faulthandler.register(signal.SIGTERM, chain=True)
+  # A run cut short by `timeout` (the GPU job's time boxes) prints where it was, then ends. To the
+  # process's own stderr: a captured sys.stderr (pytest) has no file descriptor.
+  if sys.__stderr__ is not None:
+    faulthandler.register(signal.SIGTERM, file=sys.__stderr__, chain=True)
   cfg = tyro.cli(Config, args=argv, prog="bitterwarp-profile", description=__doc__.split("\n\n")[0])
   result = profile_step(cfg, argv)
   print(markdown(result, cfg.top))
