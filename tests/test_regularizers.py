@@ -1,6 +1,7 @@
 """Each regularizer's defining property, the hook order, config names, and the counter RNG (CPU)."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -107,6 +108,45 @@ def test_hash_matches_uint32_reference():
   got = prng.hash32(torch.tensor(x.astype(np.int64))).numpy().astype(np.uint64)
   np.testing.assert_array_equal(got, ref(x))
 
+
+
+def test_bits_match_uint32_reference_and_compile_without_wide_index_constants():
+  """`_bits` is lowbias32(k ^ lowbias32(i * 0x9E3779B9 + 1)) in uint32, eager and compiled; and
+  inductor's code for the draws has no integer constant >= 2^31 in an index expression.
+
+  Triton evaluates index expressions in int32: `idx * 0x9E3779B9` there failed to compile on an
+  H100 (2026-12-13, `--compile-update`). Inductor's C++ code on the CPU shows the same expressions.
+  """
+
+  def h(v):
+    v = v & 0xFFFFFFFF
+    v ^= v >> 16
+    v = (v * 0x7FEB352D) & 0xFFFFFFFF
+    v ^= v >> 15
+    v = (v * 0x846CA68B) & 0xFFFFFFFF
+    return v ^ (v >> 16)
+
+  k = np.array([0, 5, 2**32 - 1], dtype=np.uint64)
+  i = np.arange(70_000, dtype=np.uint64)  # past 2^31 / 0x9E37: int32 products wrap in Triton
+  want = h(k[:, None] ^ h((i * 0x9E3779B9 + 1) & 0xFFFFFFFF)[None, :])
+  got = prng._bits(torch.tensor(k.astype(np.int64)), len(i)).numpy().astype(np.uint64)
+  np.testing.assert_array_equal(got, want)
+
+  from torch._inductor.utils import run_and_get_code
+
+  def draws(seed, counter):
+    return prng.normal(seed, prng.Stream.ACTOR_NOISE, counter, (256, 38)), prng._bits(seed, 70_000)
+
+  seed, counter = torch.tensor([3, 9]), torch.tensor([4, 1])
+  (z, b), code = run_and_get_code(torch.compile(draws, fullgraph=True, dynamic=False), seed, counter)
+  z_eager, b_eager = draws(seed, counter)
+  assert torch.equal(b, b_eager)  # the integer bits exactly; log and cos to rounding
+  np.testing.assert_allclose(z.numpy(), z_eager.numpy(), rtol=1e-5, atol=1e-5)
+  text = "\n".join(code)
+  consts = [int(c) for c in re.findall(r"\b(\d+)L?\s*\*\s*[xr]\d+\b", text)]
+  consts += [int(c) for c in re.findall(r"\b[xr]\d+\s*\*\s*(\d+)L?\b", text)]
+  assert consts, "no index arithmetic found: the check would pass vacuously"
+  assert max(consts) < 2**31, sorted(set(consts))[-5:]
 
 # -- network builder -------------------------------------------------------------------------
 

@@ -171,3 +171,25 @@ def test_bench_learner_rows(tmp_path):
   assert rows[-1]["mode"].startswith("baseline")
   assert json.loads(out.read_text())["rows"][0]["P"] == 2
   assert prng.fused_state("bits", "cuda:0") is not False
+
+
+@pytest.mark.parametrize("template", ["grid", "curves_dmc", "curves_mw"])
+def test_gpu_job_fills_study_templates_into_valid_specs(template, tmp_path):
+  """`tools/gpu_job.sh study`'s placeholder substitution (its own sed line, run here) turns each
+  docs/study template into a spec the sweep accepts, with 20 evaluation points and the header
+  comment left as written."""
+  from bitterwarp.trainer import sweep
+
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  job = open(os.path.join(root, "tools", "gpu_job.sh")).read()
+  line = next(ln for ln in job.splitlines() if ln.strip().startswith('sed -e "/^#/!s/@STEPS@/'))
+  src = os.path.join(root, "docs", "study", f"{template}.toml.in")
+  script = f'steps=6000; rnd=1200; TASKS=\'"hopper-hop", "mw-reach"\'\n{line.rstrip(chr(92)).strip()} "{src}"'
+  out = subprocess.run(["bash", "-c", script], capture_output=True, text=True, check=True).stdout
+  assert "@" not in "\n".join(ln for ln in out.splitlines() if not ln.startswith("#"))
+  assert out.splitlines()[0] == open(src).read().splitlines()[0]  # comments untouched
+  (tmp_path / "g.toml").write_text(out)
+  spec = sweep.load_spec(tmp_path / "g.toml")
+  runs, _ = sweep.validate(spec)
+  assert spec.tasks == ("hopper-hop", "mw-reach") and spec.steps == 6000
+  assert spec.steps // spec.eval_interval == 20 and runs

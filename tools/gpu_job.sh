@@ -19,6 +19,10 @@
 #     docs pyproject.toml .device/snap/ && (cd .device/snap/bitterwarp && for p in kernels tasks trainer \
 #     tools; do ln -sfn ../$p $p; done)
 #   device run, carrying .device/snap: bash .device/snap/tools/gpu_job.sh prep
+# Before that, on the CPU machine (about 5 min for four tasks): compile the run's CUDA kernels that
+# the staged cache lacks (MetaWorld's took 100-220 s per task on the GPU), and carry .device/6
+# with the last staging call (session 6: 2.7 MB, restored in 1 s):
+#   python -m tools.aot_cache --tasks mw-reach hopper-hop acrobot-swingup mw-push --out .device/6
 cd "$(dirname "$0")/.."; export PYTHONPATH=$PWD:/tmp/site PYTHONUNBUFFERED=1
 F='^Module\|GLFW\|warnings.warn'
 DEADLINE=${DEADLINE:-570}
@@ -35,9 +39,12 @@ R=$OUT/res; mkdir -p $R  # everything but the cache goes back as one tarball (8 
 # after unpack.sh restored the staged cache): EXPORT_CACHE=1 brings them back for the next stage.
 # Kernels a former session exported (warpcache-new.tar.xz.*, kept in .device/6 and carried):
 # restored once per machine, before the mark, on top of the staged cache.
-if [[ ! -e /tmp/cache_mark ]] && ls ../6/warpcache-new.tar.xz.* >/dev/null 2>&1; then
-  mkdir -p ~/.cache && cat ../6/warpcache-new.tar.xz.* | xz -d | tar -C ~/.cache -xf - \
-    && echo "restored exported kernels: $(ls ../6/warpcache-new.tar.xz.* | wc -l) piece(s)"
+# (`python -m tools.aot_cache` builds such pieces on a CPU machine.) Carried as .device/6 or, when
+# the call's 64 MiB are taken, copied to /tmp/stage6 by a staging call of their own.
+W6=$(ls -d ../6 /tmp/stage6 2>/dev/null | head -1)
+if [[ ! -e /tmp/cache_mark && -n $W6 ]] && ls $W6/warpcache-new.tar.xz.* >/dev/null 2>&1; then
+  t=$(date +%s); mkdir -p ~/.cache && cat $W6/warpcache-new.tar.xz.* | xz -d | tar -C ~/.cache -xf - \
+    && echo "restored exported kernels: $(ls $W6/warpcache-new.tar.xz.* | wc -l) piece(s) in $(( $(date +%s) - t )) s"
 fi
 [[ -e /tmp/cache_mark ]] || touch /tmp/cache_mark
 nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm --format=csv,noheader | tee $R/gpu.txt
@@ -141,7 +148,8 @@ if [[ $1 == study ]]; then
   fi
   echo $STEPS > /tmp/$name.steps
   steps=$STEPS; rnd=$(( steps / 5 < 10000 ? steps / 5 : 10000 )); echo "study: $steps env steps per agent"
-  sed -e "s/@STEPS@/$steps/" -e "s/@RANDOM@/$rnd/" -e "s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "s/@EVAL@/$(( steps / 20 ))/" -e "s/@CKPT@/$(( steps / 4 ))/" -e "s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
+  # (placeholders outside comments only: the templates' header comments name them)
+  sed -e "/^#/!s/@STEPS@/$steps/" -e "/^#/!s/@RANDOM@/$rnd/" -e "/^#/!s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "/^#/!s/@EVAL@/$(( steps / 20 ))/" -e "/^#/!s/@CKPT@/$(( steps / 4 ))/" -e "/^#/!s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
     ${GRID:-docs/study/grid.toml.in} > $R/$name.toml
   # COMPILE=1: every population's update through torch.compile (`compile_update`; not bit-exact)
   [[ -n $COMPILE ]] && sed -i 's/^\[loop\]$/[loop]\ncompile_update = true/' $R/$name.toml

@@ -82,7 +82,11 @@ def key(seed: torch.Tensor, stream: int, counter: torch.Tensor | int) -> torch.T
 def _bits(k: torch.Tensor, n: int) -> torch.Tensor:
   """n uniform 32-bit integers per key: [P] -> [P, n]."""
   idx = torch.arange(n, device=k.device, dtype=torch.int64)
-  return hash32(k[:, None] ^ hash32(idx * 0x9E3779B9 + 1)[None, :])
+  # `_mul32`, not `idx * 0x9E3779B9` (the same bits): inductor folds arange arithmetic into index
+  # expressions, which Triton evaluates in int32, and a constant >= 2^31 there fails to compile
+  # (H100, 2026-12-13). `_mul32`'s 16-bit halves fit, and int32 wrap-around is harmless: every
+  # product is reduced mod 2^16 or 2^32 before it is used.
+  return hash32(k[:, None] ^ hash32(_mul32(idx, 0x9E3779B9) + 1)[None, :])
 
 
 # lowbias32 as in `hash32`, and `_bits(key(seed, stream, counter), n)` in one kernel: elementwise

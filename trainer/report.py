@@ -58,6 +58,7 @@ import pyarrow.parquet as pq
 import scipy.stats
 import statsmodels.api as sm
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 from rliable import library as rly
 
 from bitterwarp.trainer import results_schema
@@ -789,6 +790,13 @@ def _save(fig: Figure, path: pathlib.Path) -> pathlib.Path:
   return path
 
 
+def _score_ticks(ax) -> None:
+  """At most 6 score ticks, in 3 significant digits: tiny early-training scores (0.00125, ...) must
+  not run into each other."""
+  ax.xaxis.set_major_locator(MaxNLocator(nbins=6))
+  ax.xaxis.set_major_formatter(lambda v, _: f"{v:.3g}")
+
+
 def _errbar_rows(ax, labels, est, lo, hi, colors, marker="o", offset=0.0, label=None):
   y = np.arange(len(labels)) + offset
   est, lo, hi = (np.asarray(v, np.float64) for v in (est, lo, hi))
@@ -822,6 +830,7 @@ def plot_first_order(df: pd.DataFrame, title: str, path: pathlib.Path) -> pathli
   ax.set_yticks(np.arange(len(labels)), labels)
   ax.invert_yaxis()
   ax.set_xlabel("IQM of score (95% CI)")
+  _score_ticks(ax)
   ax.set_title(title, fontsize=10)
   ax.grid(axis="x", alpha=0.3)
   ax.legend(fontsize=7, loc="best")
@@ -879,6 +888,7 @@ def plot_ranking(df: pd.DataFrame, title: str, path: pathlib.Path) -> pathlib.Pa
   )
   ax.invert_yaxis()
   ax.set_xlabel("IQM of score (95% CI); red: SAC")
+  _score_ticks(ax)
   ax.set_title(title, fontsize=10)
   ax.grid(axis="x", alpha=0.3)
   return _save(fig, path)
