@@ -94,19 +94,20 @@ def test_prng_independent_of_population():
   np.testing.assert_allclose([zn.mean().item(), zn.std().item()], [0.0, 1.0], atol=1e-2)
 
 
+def _lowbias32(v: np.ndarray) -> np.ndarray:
+  """lowbias32 on uint64 arrays, in plain uint32 arithmetic: the reference for `prng`."""
+  v = v & 0xFFFFFFFF
+  v ^= v >> 16
+  v = (v * 0x7FEB352D) & 0xFFFFFFFF
+  v ^= v >> 15
+  v = (v * 0x846CA68B) & 0xFFFFFFFF
+  return v ^ (v >> 16)
+
+
 def test_hash_matches_uint32_reference():
   x = np.array([0, 1, 12345, 2**31 + 7, 2**32 - 1], dtype=np.uint64)
-
-  def ref(v):
-    v = v & 0xFFFFFFFF
-    v ^= v >> 16
-    v = (v * 0x7FEB352D) & 0xFFFFFFFF
-    v ^= v >> 15
-    v = (v * 0x846CA68B) & 0xFFFFFFFF
-    return v ^ (v >> 16)
-
   got = prng.hash32(torch.tensor(x.astype(np.int64))).numpy().astype(np.uint64)
-  np.testing.assert_array_equal(got, ref(x))
+  np.testing.assert_array_equal(got, _lowbias32(x))
 
 
 
@@ -118,17 +119,9 @@ def test_bits_match_uint32_reference_and_compile_without_wide_index_constants():
   H100 (2026-12-13, `--compile-update`). Inductor's C++ code on the CPU shows the same expressions.
   """
 
-  def h(v):
-    v = v & 0xFFFFFFFF
-    v ^= v >> 16
-    v = (v * 0x7FEB352D) & 0xFFFFFFFF
-    v ^= v >> 15
-    v = (v * 0x846CA68B) & 0xFFFFFFFF
-    return v ^ (v >> 16)
-
   k = np.array([0, 5, 2**32 - 1], dtype=np.uint64)
   i = np.arange(70_000, dtype=np.uint64)  # past 2^31 / 0x9E37: int32 products wrap in Triton
-  want = h(k[:, None] ^ h((i * 0x9E3779B9 + 1) & 0xFFFFFFFF)[None, :])
+  want = _lowbias32(k[:, None] ^ _lowbias32((i * 0x9E3779B9 + 1) & 0xFFFFFFFF)[None, :])
   got = prng._bits(torch.tensor(k.astype(np.int64)), len(i)).numpy().astype(np.uint64)
   np.testing.assert_array_equal(got, want)
 

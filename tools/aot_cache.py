@@ -83,14 +83,14 @@ def exercise(task: str, steps: int) -> None:
   """A short CPU run of the study's loop on `task`: world, resets, replay, update, metrics."""
   from bitterwarp.trainer.loop import TrainConfig, Trainer
 
-  cfg = TrainConfig(
-    task=task, configs=("none+none+none",), seeds=(0,), total_steps=steps, eval_interval=steps,
-    eval_episodes=1, random_steps=steps // 2, device="cpu", name=f"aot-{task}",
-    out_dir=tempfile.mkdtemp(prefix="aot-"), checkpoint_interval=10**9, log_interval=10**9,
-    overest_states=1, overest_rollouts=2, hidden=(32, 32), batch_size=32, progress=False,
-    tensorboard=False, val_every=4,
-  )
-  Trainer(cfg, resume=False).run()
+  with tempfile.TemporaryDirectory(prefix="aot-") as out_dir:
+    cfg = TrainConfig(
+      task=task, configs=("none+none+none",), seeds=(0,), total_steps=steps, eval_interval=steps,
+      eval_episodes=1, random_steps=steps // 2, device="cpu", name=f"aot-{task}", out_dir=out_dir,
+      checkpoint_interval=10**9, log_interval=10**9, overest_states=1, overest_rollouts=2,
+      hidden=(32, 32), batch_size=32, progress=False, tensorboard=False, val_every=4,
+    )
+    Trainer(cfg, resume=False).run()
 
 
 def variants(wp, recorder: LaunchRecorder):
