@@ -124,6 +124,35 @@ def test_critic_loss_falls_on_toy_problem(name):
   np.testing.assert_array_less(last.numpy(), 0.3 * 2 * rew.var().item())
 
 
+def test_failed_compile_falls_back_to_eager(monkeypatch, caplog):
+  """A compile that fails (here a backend raising what inductor's Triton codegen raised on an H100
+  in session 6) warns, keeps the reason and runs the update eagerly: bit-identical to eager."""
+
+  def failing_backend(gm, example_inputs):
+    raise ValueError("Scalar 2654435769 is out of range for type int32")
+
+  real = torch.compile
+  monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend=failing_backend, fullgraph=True))
+  torch._dynamo.reset()
+  seeds = [3, 4]
+  eager = sac.Population([(config.parse("none+none+none", SMALL), seeds)], OD, A)
+  fallback = sac.Population([(config.parse("none+none+none", SMALL), seeds)], OD, A, compile=True)
+  with caplog.at_level("WARNING", logger="bitterwarp.trainer.sac"):
+    for step in range(2):
+      batch = _stack(seeds, step)
+      s_e = eager.update([batch])[0]
+      s_f = fallback.update([batch])[0]
+      for k in s_e:
+        assert torch.equal(s_f[k], s_e[k]), (k, step)
+  up = fallback._update[0]
+  assert not up.compiled and "out of range for type int32" in up.error, up.error
+  assert sum("running it eagerly" in r.message for r in caplog.records) == 1
+  for p in range(len(seeds)):
+    a, b = _agent_tensors(eager.states[0], p), _agent_tensors(fallback.states[0], p)
+    for k in a:
+      assert torch.equal(a[k], b[k]), (p, k)
+
+
 def test_stacked_group_rejects_configs_of_another_builder():
   with pytest.raises(ValueError, match="network builder"):
     sac.Learner([(config.parse("none+ln+none", SMALL), 2), (config.parse("cdq+none+res", SMALL), 2)], OD, A)

@@ -7,6 +7,8 @@
 #   mw     (once the compiles are done) MetaWorld env bench and the overflow stress
 #   verify a short MetaWorld training run (the per-world task arrays), then the CUDA tests
 #   study  a time-boxed slice of the GPU study (docs/study/); repeat while the machine is warm
+#   fetch  the next pieces of the run that `study` packed (tools/carry.py): the run outlives the
+#          machine; call until it says "0 left"
 # Each part is cut to the time left before DEADLINE seconds; results come back through $OUT.
 # Short calls: a machine taken back mid-call loses only that call (2026-12-13: twice).
 #
@@ -23,6 +25,13 @@
 # the staged cache lacks (MetaWorld's took 100-220 s per task on the GPU), and carry .device/6
 # with the last staging call (session 6: 2.7 MB, restored in 1 s):
 #   python -m tools.aot_cache --tasks mw-reach hopper-hop acrobot-swingup mw-push --out .device/6
+# A run longer than one machine (tools/carry.py): every `study` call packs its run with the newest
+# checkpoints and brings back the first 4 pieces of 14 MiB; `NAME=... gpu_job.sh fetch` calls bring
+# the rest ("0 left"). Here: `python -m tools.carry gather /work/.device --name NAME --to
+# .device/carry/NAME`, then `python -m tools.carry split .device/carry/NAME --into .device/in`.
+# On the next machine, after staging, one call per folder K (carrying .device/in/K alone):
+# `mkdir -p /tmp/carry_in && cp .device/in/K/* /tmp/carry_in/`; the next `study` call of NAME
+# unpacks it and resumes.
 cd "$(dirname "$0")/.."; export PYTHONPATH=$PWD:/tmp/site PYTHONUNBUFFERED=1
 F='^Module\|GLFW\|warnings.warn'
 DEADLINE=${DEADLINE:-570}
@@ -136,6 +145,11 @@ if [[ $1 == study ]]; then
   # ledger, the results and every population's rows so far come back through $OUT, so a machine
   # lost between calls costs only the steps since the last call.
   name=${NAME:-study}; out=/tmp/$name  # NAME, GRID: another grid (docs/study/curves_*.toml.in)
+  # A run carried from an earlier machine (`tools/carry.py`; staged into /tmp/carry_in by calls of
+  # their own): unpacked once, where this machine has no run of that name yet.
+  if [[ ! -e $out && -n $(ls /tmp/carry_in/$name-*.manifest.json 2>/dev/null) ]]; then
+    python -m tools.carry unpack /tmp/carry_in --into $out --name $name || exit 1
+  fi
   # The steps: STEPS, else those this machine chose for NAME before (the spec must not change between
   # calls), else sized from the probe (this machine's, else run now) for STUDY_S seconds of device
   # time over all the study's calls (default: what is left of this one).
@@ -156,9 +170,21 @@ if [[ $1 == study ]]; then
   python -m tools.sweep --spec $R/$name.toml --out $out --dry-run | tail -6
   part study $(( DEADLINE - 45 )) python -m tools.sweep --spec $R/$name.toml --out $out --corun ${CORUN:-4} \
     --stop-after $(( $(left) - 75 )) --no-progress
-  python -m tools.sweep --spec $R/$name.toml --out $out --status | tail -8
+  st=$(python -m tools.sweep --spec $R/$name.toml --out $out --status); echo "$st" | tail -8
   (cd $out && tar -cf - ledger.sqlite results pops/*/attempts.jsonl pops/*/worker.log pops/*/run/metrics.parquet \
-    2>/dev/null | xz -T0 -3 > $OUT/$name.tar.xz); ls -la $OUT
+    2>/dev/null | xz -T0 -3 > $OUT/$name.tar.xz)
+  # The whole run with its newest checkpoints, so that it outlives this machine: packed in 14-MiB
+  # pieces; this call brings back the first four, `fetch` calls the rest (CARRY=0, or nothing
+  # pending: none).
+  if [[ ${CARRY:-1} == 1 ]] && ! grep -q "^runs: .*, 0 pending" <<< "$st"; then
+    python -m tools.carry pack $out --out /tmp/pack_$name && \
+      python -m tools.carry send /tmp/pack_$name --to $OUT --max-mib 62 --max-files 5
+  fi
+  ls -la $OUT
+fi
+
+if [[ $1 == fetch ]]; then  # the next pieces of the newest pack of NAME (see `study`)
+  python -m tools.carry send /tmp/pack_${NAME:-study} --to $OUT --max-mib 63 --max-files 7
 fi
 
 # Kernels compiled here that the staged cache lacked: bring back warpcache-new.tar.xz.*, keep them

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import math
 from collections.abc import Sequence
 
@@ -45,6 +46,8 @@ from bitterwarp.trainer import graphs, plasticity, prng, targets
 from bitterwarp.trainer.config import AgentConfig, parse
 from bitterwarp.trainer.nets import MLPSpec, StackedMLP, expand_members
 from bitterwarp.trainer.optim import Adam, AdamState, GradStep, SamStep, per_member
+
+log = logging.getLogger(__name__)
 
 _LOG2 = math.log(2.0)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -388,21 +391,56 @@ def _differ(parts) -> str:
   return ", ".join(name for i, (name, _) in enumerate(keys[0]) if len({k[i][1] for k in keys}) > 1)
 
 
-def compiled_update(learner: Learner):
+def compiled_update(learner: Learner) -> CompiledUpdate:
+  """`learner.update` through `torch.compile`: see `CompiledUpdate`."""
+  return CompiledUpdate(learner)
+
+
+class CompiledUpdate:
   """`learner.update` through `torch.compile` (inductor, one graph with no breaks).
 
   The forward and backward passes, the optimizer steps and the random-number hashing of an update
   are traced as one graph (`torch.autograd.grad` included), and inductor fuses its elementwise
   chains. On CUDA that is far fewer kernel launches than eager's several hundred. Results equal
   eager's to float rounding, not bit for bit. The first call compiles: about a minute on a CPU.
+
+  If that first compile fails (session 6: inductor's Triton codegen on an H100 rejected what the
+  CPU had compiled), it warns once, keeps the reason in `error` and runs eagerly from then on, as a
+  failed CUDA graph capture does (`graphs.Graphed`). Compilation runs before any kernel, so the
+  state is untouched. Errors after a successful compile are raised as they are.
   """
-  fn = torch.compile(learner.update, fullgraph=True, dynamic=False)
 
-  def update(state: SACState, batch: dict[str, torch.Tensor]):
+  def __init__(self, learner: Learner):
+    self._eager = learner.update
+    self._fn = torch.compile(learner.update, fullgraph=True, dynamic=False)
+    self._first = True
+    self.error = ""
+
+  @property
+  def compiled(self) -> bool:
+    """False once the compile failed and the update fell back to eager."""
+    return not self.error
+
+  def __call__(self, state: SACState, batch: dict[str, torch.Tensor]):
+    if not self._first:
+      return self._run(state, batch)
+    try:
+      out = self._run(state, batch)
+    except torch._dynamo.exc.TorchDynamoException as e:
+      cause = getattr(e, "inner_exception", None) or e  # a backend's own error, e.g. Triton's
+      lines = str(cause).strip().splitlines()
+      self.error = f"{type(e).__name__} ({type(cause).__name__}: {lines[0] if lines else ''})"
+      log.warning("torch.compile of the update failed, running it eagerly: %s", self.error)
+      self._fn = self._eager
+      out = self._eager(state, batch)
+    self._first = False
+    return out
+
+  def _run(self, state, batch):
+    if self._fn is self._eager:
+      return self._eager(state, batch)
     with torch._dynamo.config.patch(trace_autograd_ops=True):
-      return fn(state, batch)
-
-  return update
+      return self._fn(state, batch)
 
 
 class Population:
