@@ -120,7 +120,6 @@ def pack(run: Path, out: Path, piece_mib: float = 14, name: str = "") -> Path:
         piece = out / f"{base}.tar.xz.{k:02d}"
         piece.write_bytes(data)
         pieces.append({"file": piece.name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()})
-    whole = _sha256(xz_path)
   manifest = {
     "name": name,
     "base": base,
@@ -128,7 +127,6 @@ def pack(run: Path, out: Path, piece_mib: float = 14, name: str = "") -> Path:
     "source": str(run),
     "files": len(files),
     "tar_bytes": raw,
-    "sha256": whole,
     "checkpoints": kept,
     "pieces": pieces,
   }
@@ -152,9 +150,9 @@ def _compress(src: Path, dst: Path) -> None:
     shutil.copyfileobj(fi, fo, 8 * MiB)
 
 
-def _manifests(folder: Path) -> list[dict]:
+def _manifests(folder: Path, recursive: bool = False) -> list[dict]:
   found = []
-  for p in sorted(Path(folder).glob(f"*.{MANIFEST}")):
+  for p in sorted(Path(folder).rglob(f"*.{MANIFEST}") if recursive else Path(folder).glob(f"*.{MANIFEST}")):
     m = json.loads(p.read_text())
     m["_path"] = p
     found.append(m)
@@ -220,20 +218,11 @@ def gather(sources: tuple[Path, ...], name: str, to: Path) -> Path:
   Returns the manifest's path in `to`; raises `CarryError` naming any piece that is missing or
   altered (the pack then cannot be unpacked: fetch the rest, or the run resumes from older work).
   """
-  found: dict[str, Path] = {}
-  manifests = []
-  for src in sources:
-    for p in sorted(Path(src).rglob("*")):
-      if p.name.endswith(f".{MANIFEST}"):
-        m = json.loads(p.read_text())
-        if m["name"] == name:
-          m["_path"] = p
-          manifests.append(m)
-      elif p.is_file():
-        found.setdefault(p.name, p)
+  manifests = [m for src in sources for m in _manifests(src, recursive=True) if m["name"] == name]
   if not manifests:
     raise CarryError(f"no pack manifest for {name!r} under {', '.join(map(str, sources))}")
   m = max(manifests, key=lambda m: m["created"])
+  found = {p.name: p for src in sources for p in Path(src).rglob(f"{m['base']}.tar.xz.*")}
   to = Path(to)
   to.mkdir(parents=True, exist_ok=True)
   for old in to.iterdir():  # another pack of this name: not this one's
@@ -296,11 +285,9 @@ def unpack(pack_dir: Path, into: Path, name: str = "") -> Path:
   tmp = Path(tempfile.mkdtemp(prefix=f".{into.name}.", dir=into.parent))
   try:
     xz_path = tmp / ".run.tar.xz"
-    with open(xz_path, "wb") as f:
+    with open(xz_path, "wb") as f:  # the pieces in manifest order, each checked above
       for p in m["pieces"]:
         f.write((pack_dir / p["file"]).read_bytes())
-    if _sha256(xz_path) != m["sha256"]:
-      raise CarryError(f"pack {m['base']}: the joined pieces do not match the manifest's SHA-256")
     run = tmp / "run"
     with lzma.open(xz_path) as fx, tarfile.open(fileobj=fx, mode="r|") as tf:
       tf.extractall(run, filter="data")
