@@ -122,6 +122,16 @@ def test_end_to_end_run_logs_finite_metrics_per_eval_point(runs):
     np.testing.assert_allclose(r["overestimation"], r["q_states"] - r["mc_soft_return"], rtol=1e-5, atol=1e-5)
   # Updates: (N - random_steps) x RR per agent.
   assert summary["updates"] == (N - 40) * 2 and rows[-1]["updates"] == (N - 40) * 2
+  # The first policy iteration (graph captures, compiles) is timed apart from the steady pace
+  # (2 worlds per agent: (N - 40) / 2 policy iterations).
+  assert summary["first_policy_iteration_s"] > 0 and summary["policy_iteration_ms"] > 0
+  assert summary["first_policy_iteration_s"] * 1e3 + summary["policy_iteration_ms"] * ((N - 40) // 2 - 1) <= (
+    summary["train_s"] * 1e3
+  )
+  assert summary["fallbacks"] == {}  # the CPU has no graphs to fail and nothing was compiled
+  a._g["update"].error = "RuntimeError: capture failed"  # as `graphs.Graphed` records a failure
+  assert a.fallbacks() == {"graph:update": "RuntimeError: capture failed"}
+  a._g["update"].error = ""
   # The Parquet file holds the same rows; TensorBoard and checkpoints were written.
   out = Path(summary["parquet"])
   _assert_tree_equal(runlog.read_parquet(out), rows)

@@ -31,7 +31,8 @@
 # .device/carry/NAME`, then `python -m tools.carry split .device/carry/NAME --into .device/in`.
 # On the next machine, after staging, one call per folder K (carrying .device/in/K alone):
 # `mkdir -p /tmp/carry_in && cp .device/in/K/* /tmp/carry_in/`; the next `study` call of NAME
-# unpacks it and resumes.
+# unpacks it and resumes. A 14-MiB piece also fits beside each of the first three staging calls'
+# 46 MB (session 8: H200 to H100, 7 pieces in 4 calls); the manifest must come along once.
 cd "$(dirname "$0")/.."; export PYTHONPATH=$PWD:/tmp/site PYTHONUNBUFFERED=1
 F='^Module\|GLFW\|warnings.warn'
 DEADLINE=${DEADLINE:-570}
@@ -97,11 +98,11 @@ if [[ $1 == prep ]]; then
   # (30 s was too short in session 5: no "done" line; the build and capture alone take a while)
   want probe_p10 && part probe_p10 90 python -m tools.train --task hopper-hop --configs none+none+none \
     --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 4000 --eval-interval 4000 --name p10 $TRAIN \
-    | grep "^done\|Error" | tee $R/probe_p10.txt
+    | grep "^done\|Error\|fallback" | tee $R/probe_p10.txt
   # The same with the update through torch.compile (one group: one compile, about a minute).
   want probe_p10_compiled && part probe_p10_compiled 120 python -m tools.train --task hopper-hop \
     --configs none+none+none --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 4000 --eval-interval 4000 --name p10c \
-    --compile-update $TRAIN | grep "^done\|Error" | tee $R/probe_p10_compiled.txt
+    --compile-update $TRAIN | grep "^done\|Error\|fallback" | tee $R/probe_p10_compiled.txt
   want probe_p80_rr2_unstacked && part probe_p80_rr2_unstacked 40 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2000 --eval-interval 2000 --name p80u --no-stack-configs $TRAIN | grep "^done" \
     | tee $R/probe_unstacked.txt

@@ -98,9 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     f"done: {summary['env_steps']} env steps and {summary['updates']} updates per agent, P={trainer.P}, "
     f"{summary['wall_s']:.1f} s; training {summary['env_steps_per_s']:,.0f} env-steps/s and "
     f"{summary['agent_updates_per_s']:,.0f} agent-updates/s (all agents, evaluation excluded), "
-    f"{summary['policy_iteration_ms']:.3f} ms per iteration after the random phase; "
+    f"{summary['policy_iteration_ms']:.3f} ms per iteration after the random phase "
+    f"(the first, {summary['first_policy_iteration_s']:.2f} s with graph captures and compiles, left out); "
     f"stopped agents: {summary['stopped'] or 'none'}; rows: {summary['parquet']}"
   )
+  for part, why in summary["fallbacks"].items():  # a part that runs eagerly after all
+    print(f"  eager fallback: {part}: {why}")
   last = {}
   for r in summary["rows"]:
     last[(r["config"], r["seed"])] = r

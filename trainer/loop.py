@@ -819,6 +819,15 @@ class Trainer:
 
   # -- running several trainers together -------------------------------------------------------
 
+  def fallbacks(self) -> dict[str, str]:
+    """The parts that run eagerly after all, by name, with the reason: a failed CUDA graph capture
+    (`graphs.Graphed`) or a failed `torch.compile` of a group's update (`sac.CompiledUpdate`)."""
+    out = {f"graph:{k}": g.error for k, g in self._g.items() if g.error}
+    for i, up in enumerate(self.population._update):
+      if getattr(up, "error", ""):
+        out[f"compile:group{i}"] = up.error
+    return out
+
   def use_own_stream(self) -> None:
     """On CUDA, puts all of this trainer's later work (torch and Warp) on a stream of its own."""
     if torch.device(self.device).type == "cuda" and self.stream is None:
@@ -859,6 +868,9 @@ class Trainer:
     t0, it0, up0 = time.perf_counter(), self.iteration, self.n_updates
     train_time = policy_time = 0.0
     policy_iters = 0
+    # The first policy iteration of a process captures the update's graph (and compiles it with
+    # `compile_update`): timed on its own, so that `policy_iteration_ms` is the steady pace.
+    first_policy_s = None
     try:
       while self.steps_done < cfg.total_steps:
         ti = time.perf_counter()
@@ -866,7 +878,9 @@ class Trainer:
         self._iteration()
         dt = time.perf_counter() - ti
         train_time += dt
-        if policy:
+        if policy and first_policy_s is None:
+          first_policy_s = dt
+        elif policy:
           policy_time, policy_iters = policy_time + dt, policy_iters + 1
         step = self.steps_done
         if bar is not None:
@@ -902,9 +916,12 @@ class Trainer:
       "train_s": train_time,
       "env_steps_per_s": iters * self.P * self.E / max(train_time, 1e-9),
       "agent_updates_per_s": upds * self.P / max(train_time, 1e-9),
-      # Host time per iteration after the random phase (the device runs ahead of the host up to
-      # the next sync, so over many iterations this is the device's pace too).
+      # Host time per iteration after the random phase, the first policy iteration left out (the
+      # device runs ahead of the host up to the next sync, so over many iterations this is the
+      # device's pace too).
       "policy_iteration_ms": 1e3 * policy_time / policy_iters if policy_iters else float("nan"),
+      "first_policy_iteration_s": float("nan") if first_policy_s is None else first_policy_s,
+      "fallbacks": self.fallbacks(),
       "stopped": [self.agent_list[p] for p in np.flatnonzero(self.stopped)],
       "parquet": str(logger.parquet_path),
       "rows": list(self.rows),
