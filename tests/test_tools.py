@@ -173,7 +173,7 @@ def test_bench_learner_rows(tmp_path):
   assert prng.fused_state("bits", "cuda:0") is not False
 
 
-@pytest.mark.parametrize("template", ["grid", "curves_dmc", "curves_mw"])
+@pytest.mark.parametrize("template", ["grid", "curves_dmc", "curves_mw", "curves_dog"])
 def test_gpu_job_fills_study_templates_into_valid_specs(template, tmp_path):
   """`tools/gpu_job.sh study`'s placeholder substitution (its own sed line, run here) turns each
   docs/study template into a spec the sweep accepts, with 20 evaluation points and the header

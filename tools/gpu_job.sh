@@ -17,14 +17,17 @@
 # typeguard==4.7.0` prints (site packages into /tmp/site, Warp kernel cache into ~/.cache/warp;
 # the last staging call can also run `prep`), from a snapshot of the tree that has a
 # `bitterwarp/` package folder (the GPU machine has no editable install):
-#   rm -rf .device/snap && mkdir -p .device/snap && cp -r bitterwarp kernels tasks trainer tools tests \
-#     docs pyproject.toml .device/snap/ && (cd .device/snap/bitterwarp && for p in kernels tasks trainer \
-#     tools; do ln -sfn ../$p $p; done)
+#   rm -rf .device/snap && mkdir -p .device/snap/docs/study && cp -r bitterwarp kernels tasks trainer tools \
+#     tests pyproject.toml .device/snap/ && cp docs/study/*.toml.in .device/snap/docs/study/ && \
+#     (cd .device/snap/bitterwarp && for p in kernels tasks trainer tools; do ln -sfn ../$p $p; done)
+# (only the grids of docs/: the last staging call's 64 MiB hold .device/4-6 and this snapshot)
 #   device run, carrying .device/snap: bash .device/snap/tools/gpu_job.sh prep
 # Before that, on the CPU machine (about 5 min for four tasks): compile the run's CUDA kernels that
 # the staged cache lacks (MetaWorld's took 100-220 s per task on the GPU), and carry .device/6
 # with the last staging call (session 6: 2.7 MB, restored in 1 s):
 #   python -m tools.aot_cache --tasks mw-reach hopper-hop acrobot-swingup mw-push --out .device/6
+# (session 8 added dog-run to that pack: `--tasks dog-run --since T`, T the time of the first run, packs
+# the first run's modules too; 192 module folders, 3.9 MB)
 # A run longer than one machine (tools/carry.py): every `study` call packs its run with the newest
 # checkpoints and brings back the first 4 pieces of 14 MiB; `NAME=... gpu_job.sh fetch` calls bring
 # the rest ("0 left"). Here: `python -m tools.carry gather /work/.device --name NAME --to
