@@ -817,8 +817,6 @@ class Trainer:
     """
     return graphs.run_to_end(self.steps(until, deadline))
 
-  # -- running several trainers together -------------------------------------------------------
-
   def fallbacks(self) -> dict[str, str]:
     """The parts that run eagerly after all, by name, with the reason: a failed CUDA graph capture
     (`graphs.Graphed`) or a failed `torch.compile` of a group's update (`sac.CompiledUpdate`)."""
@@ -827,6 +825,8 @@ class Trainer:
       if getattr(up, "error", ""):
         out[f"compile:group{i}"] = up.error
     return out
+
+  # -- running several trainers together -------------------------------------------------------
 
   def use_own_stream(self) -> None:
     """On CUDA, puts all of this trainer's later work (torch and Warp) on a stream of its own."""
