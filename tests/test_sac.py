@@ -146,6 +146,7 @@ def test_failed_compile_falls_back_to_eager(monkeypatch, caplog):
         assert torch.equal(s_f[k], s_e[k]), (k, step)
   up = fallback._update[0]
   assert not up.compiled and "out of range for type int32" in up.error, up.error
+  assert fallback.compile_errors() == {0: up.error} and eager.compile_errors() == {}
   assert sum("running it eagerly" in r.message for r in caplog.records) == 1
   for p in range(len(seeds)):
     a, b = _agent_tensors(eager.states[0], p), _agent_tensors(fallback.states[0], p)

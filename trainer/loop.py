@@ -821,9 +821,7 @@ class Trainer:
     """The parts that run eagerly after all, by name, with the reason: a failed CUDA graph capture
     (`graphs.Graphed`) or a failed `torch.compile` of a group's update (`sac.CompiledUpdate`)."""
     out = {f"graph:{k}": g.error for k, g in self._g.items() if g.error}
-    for i, up in enumerate(self.population._update):
-      if getattr(up, "error", ""):
-        out[f"compile:group{i}"] = up.error
+    out.update({f"compile:group{g}": e for g, e in self.population.compile_errors().items()})
     return out
 
   # -- running several trainers together -------------------------------------------------------

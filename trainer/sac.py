@@ -467,6 +467,10 @@ class Population:
       self.states.append(learner.init_state(seeds))
     self._update = [compiled_update(ln) if compile else ln.update for ln in self.learners]
 
+  def compile_errors(self) -> dict[int, str]:
+    """Per group whose `torch.compile` failed (it runs eagerly), the reason (`CompiledUpdate.error`)."""
+    return {g: up.error for g, up in enumerate(self._update) if getattr(up, "error", "")}
+
   def update(self, batches: Sequence[dict[str, torch.Tensor]], streams=None) -> list[dict[str, torch.Tensor]]:
     """One update of every group; batches[g] holds group g's [P_g, B, ...] tensors.
 
