@@ -866,8 +866,9 @@ class Trainer:
     t0, it0, up0 = time.perf_counter(), self.iteration, self.n_updates
     train_time = policy_time = 0.0
     policy_iters = 0
-    # The first policy iteration of a process captures the update's graph (and compiles it with
-    # `compile_update`): timed on its own, so that `policy_iteration_ms` is the steady pace.
+    # The first policy iteration of a process makes the update's first calls: the compile with
+    # `compile_update`, and the graph capture too where it holds >= 3 updates (E x RR; else the
+    # capture, far shorter, falls in the next). Timed on its own: `policy_iteration_ms` is the pace.
     first_policy_s = None
     try:
       while self.steps_done < cfg.total_steps:
