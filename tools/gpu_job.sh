@@ -172,8 +172,11 @@ if [[ $1 == study ]]; then
   # COMPILE=1: every population's update through torch.compile (`compile_update`; not bit-exact)
   [[ -n $COMPILE ]] && sed -i 's/^\[loop\]$/[loop]\ncompile_update = true/' $R/$name.toml
   python -m tools.sweep --spec $R/$name.toml --out $out --dry-run | tail -6
-  part study $(( DEADLINE - 45 )) python -m tools.sweep --spec $R/$name.toml --out $out --corun ${CORUN:-4} \
-    --stop-after $(( $(left) - 75 )) --no-progress
+  # The sweep stops (and checkpoints) STOP_MARGIN s before the deadline and is killed KILL_MARGIN s
+  # before it: the gap covers an evaluation point in progress and the checkpoint write; the rest
+  # covers the status, the tarball and the pack. With CARRY=0 there is no pack: 50 and 15 suffice.
+  part study $(( DEADLINE - ${KILL_MARGIN:-45} )) python -m tools.sweep --spec $R/$name.toml --out $out \
+    --corun ${CORUN:-4} --stop-after $(( $(left) - ${STOP_MARGIN:-75} )) --no-progress
   st=$(python -m tools.sweep --spec $R/$name.toml --out $out --status); echo "$st" | tail -8
   (cd $out && tar -cf - ledger.sqlite results pops/*/attempts.jsonl pops/*/worker.log pops/*/run/metrics.parquet \
     2>/dev/null | xz -T0 -3 > $OUT/$name.tar.xz)
