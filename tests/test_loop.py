@@ -260,3 +260,51 @@ def test_demo_defaults_are_a_short_labelled_cpu_run():
   assert study.departures() == []
   assert any("hidden" in d for d in demo.departures())
   assert dataclasses.replace(demo, name="x").run_dir == Path("runs") / "x"
+
+
+def _reset_cfg(out_dir, **kw):
+  """none vs res, one seed: a reset after update 80, the last of the iteration ending at step 80.
+
+  E = 2 worlds x RR 2 = 4 updates an iteration, the first at step 42, so update 80 ends step 80.
+  The reset interval is 200,000 x 0.0002 = 40 env steps = 80 updates.
+  """
+  base = dict(configs=("none+none+none", "none+none+res"), seeds=(3,), total_steps=100)
+  base.update(random_steps=40, schedule_scale=0.0002, eval_interval=40, log_interval=1_000)
+  base.update(kw)
+  return _cfg(out_dir, **base)
+
+
+def test_evaluation_at_a_reset_step_sees_the_agent_before_the_reset(tmp_path):
+  """Nikishin et al.'s loop evaluates, then resets: an evaluation point never scores a fresh agent.
+
+  Until its first reset, a `res` agent is the `none` agent of its seed, bit for bit. So the two
+  agents' evaluation rows at the reset's step must be equal, and they must differ after it.
+  """
+  t = Trainer(_reset_cfg(tmp_path / "A"))
+  rows = t.run()["rows"]
+  st = t.population.states[0]
+  assert st.resets.tolist() == [0, 1]  # the reset happened, to the res agent only
+  by = {(r["config"], r["env_steps"]): r for r in _rows_without_timing(rows)}
+  assert sorted({s for _, s in by}) == [40, 80, 100]
+  for step in (40, 80):
+    a, b = dict(by[("none+none+none", step)]), dict(by[("none+none+res", step)])
+    for r in (a, b):
+      del r["config"], r["agent"]
+    _assert_tree_equal(a, b, f"step {step}")
+  assert by[("none+none+none", 100)]["return"] != by[("none+none+res", 100)]["return"]
+
+
+def test_evaluation_timing_does_not_change_training(tmp_path):
+  """Schedules held for an evaluation point train on exactly as ones that are not.
+
+  A evaluates at 40, 80 and 100; B at 30, 60, 90 and 100. The reset (after update 80, step 80) is
+  held in A only; ReDo (every 200,000 x 0.0002 = 40 updates: steps 60, 80 and 100) is held at 80
+  and 100 in A, and at 60 and 100 in B.
+  """
+  configs = ("none+none+none", "none+none+res", "none+none+redo")
+  a = Trainer(_reset_cfg(tmp_path / "A", configs=configs))
+  a.run()
+  b = Trainer(_reset_cfg(tmp_path / "B", configs=configs, eval_interval=30))
+  b.run()
+  assert b.population.states[0].resets.tolist() == [0, 1, 0] and a.n_updates == b.n_updates
+  _assert_tree_equal(_export(a.population.states[0]), _export(b.population.states[0]))

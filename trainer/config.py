@@ -184,6 +184,11 @@ class ResetConfig:
   learner restarts, the replay buffer stays (our reading of their code, which rebuilds the agent).
   TOP/GPL state (bandit weights, beta) is not reset.
 
+  The schedule counts updates (`plasticity.FullReset`): reset k follows update k x interval x RR,
+  which ends env step random_steps + k x interval. Nikishin et al.'s loop counts env steps from 0,
+  so their resets come random_steps earlier. As in their loop, an evaluation point at a reset's
+  step scores the agent before the reset (`loop`'s module docstring, step 5).
+
   Attributes:
     interval: environment steps between resets (our reading of Nikishin et al.: 200,000).
     unit: "env_steps" or "updates" (the latter is D'Oro et al. 2023's SR-SAC convention).

@@ -34,7 +34,11 @@ One iteration steps all P E training worlds once (E env steps per agent):
      worlds that finished this step; episodes that end during the random phase are not fed);
   4. one validation-world step (every `val_every` iterations);
   5. after the random phase: E x RR updates, each on a fresh `replay.sample`, each followed by the
-     plasticity schedules (`Population.after_update`: resets, ReDo).
+     plasticity schedules (`Population.after_update`: resets, ReDo). A schedule due after the
+     iteration's last update waits until that step's evaluation point (if any) has run, as
+     Nikishin et al.'s loop evaluates, then resets: an evaluation never scores a freshly reset
+     agent. It still runs before the next iteration acts and before any checkpoint, so training
+     is the same whether or not an evaluation falls on the step.
 Updates start with the first policy step (env step `random_steps`), as in jaxrl-style SAC; an
 agent makes (total_steps - random_steps) * RR updates.
 
@@ -421,6 +425,7 @@ class Trainer:
     self.next_checkpoint = cfg.checkpoint_interval
     self.next_log = cfg.log_interval
     self.last_eval_step = -1
+    self._held_schedules = None  # (n_updates, batches) held by `_updates` for an evaluation point
     self.stopped = np.zeros(P, dtype=bool)
     self.stopped_at = np.full(P, -1, dtype=np.int64)
     self.stopped_updates = np.zeros(P, dtype=np.int64)
@@ -532,6 +537,7 @@ class Trainer:
 
   def _iteration(self) -> None:
     """One iteration (see the module docstring); on CUDA each hot part replays a CUDA graph."""
+    self._run_held_schedules()
     cfg, E, i = self.cfg, self.E, self.iteration
     random_phase = i * E < cfg.random_steps
     phase = "random" if random_phase else "policy"
@@ -550,11 +556,24 @@ class Trainer:
 
   def _updates(self, n: int) -> None:
     pop = self.population
-    for _ in range(n):
+    for k in range(n):
       batches = self._g["update"]()
       self.n_updates += 1
-      pop.after_update(self.n_updates, batches)
+      if k == n - 1 and pop.schedules_due(self.n_updates):
+        # Held for the step's evaluation (module docstring, 5). The batches are the update graph's
+        # static outputs, valid until its next replay; ReDo scores a copy, whatever runs between.
+        held = [{key: v.clone() for key, v in b.items()} for b in batches]
+        self._held_schedules = (self.n_updates, held)
+      else:
+        pop.after_update(self.n_updates, batches)
       self.stat_count += 1
+
+  def _run_held_schedules(self) -> None:
+    """Runs the schedules that `_updates` held for an evaluation point, if any."""
+    if self._held_schedules is not None:
+      n_updates, batches = self._held_schedules
+      self._held_schedules = None
+      self.population.after_update(n_updates, batches)
 
   def _build_graphs(self) -> dict[str, graphs.Graphed]:
     """The iteration's parts, each a `graphs.Graphed` (CUDA graphs on CUDA, plain calls on CPU)."""
@@ -749,6 +768,7 @@ class Trainer:
     self._t_log, self._it_log, self._upd_log = time.perf_counter(), self.iteration, self.n_updates
 
   def save_checkpoint(self) -> Path:
+    self._run_held_schedules()  # a checkpoint holds the state after the step's schedules
     return self.ckpt.save(self.state_dict(), self.steps_done)
 
   # -- the run -------------------------------------------------------------------------------
@@ -894,6 +914,7 @@ class Trainer:
           self._log_eval(logger, rows)
           while self.next_eval <= step:
             self.next_eval += cfg.eval_interval
+        self._run_held_schedules()
         stop = (until is not None and step >= until) or (deadline is not None and time.time() >= deadline)
         if step >= self.next_checkpoint or final or stop:
           self.save_checkpoint()

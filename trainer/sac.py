@@ -482,6 +482,10 @@ class Population:
     ]
     return graphs.fork(fns, streams)
 
+  def schedules_due(self, n_updates: int) -> bool:
+    """Whether any group has a schedule due after update number n_updates."""
+    return any(ln.schedule.due(n_updates) for ln in self.learners)
+
   def after_update(self, n_updates: int, batches) -> list[dict[str, torch.Tensor]]:
     """Runs the schedules due after update number n_updates (resets, ReDo)."""
     return [
