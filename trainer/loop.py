@@ -537,7 +537,6 @@ class Trainer:
 
   def _iteration(self) -> None:
     """One iteration (see the module docstring); on CUDA each hot part replays a CUDA graph."""
-    self._run_held_schedules()
     cfg, E, i = self.cfg, self.E, self.iteration
     random_phase = i * E < cfg.random_steps
     phase = "random" if random_phase else "policy"
@@ -768,7 +767,6 @@ class Trainer:
     self._t_log, self._it_log, self._upd_log = time.perf_counter(), self.iteration, self.n_updates
 
   def save_checkpoint(self) -> Path:
-    self._run_held_schedules()  # a checkpoint holds the state after the step's schedules
     return self.ckpt.save(self.state_dict(), self.steps_done)
 
   # -- the run -------------------------------------------------------------------------------
@@ -914,7 +912,7 @@ class Trainer:
           self._log_eval(logger, rows)
           while self.next_eval <= step:
             self.next_eval += cfg.eval_interval
-        self._run_held_schedules()
+        self._run_held_schedules()  # before the next iteration acts and before any checkpoint
         stop = (until is not None and step >= until) or (deadline is not None and time.time() >= deadline)
         if step >= self.next_checkpoint or final or stop:
           self.save_checkpoint()
