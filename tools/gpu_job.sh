@@ -7,6 +7,8 @@
 #   mw     (once the compiles are done) MetaWorld env bench and the overflow stress
 #   verify a short MetaWorld training run (the per-world task arrays), then the CUDA tests
 #   study  a time-boxed slice of the GPU study (docs/study/); repeat while the machine is warm
+#   study_bg  the same study as one background process that runs on between calls; each call
+#          waits and brings back the rows so far (no resume or stop margins; dies with the machine)
 #   fetch  the next pieces of the run that `study` packed (tools/carry.py): the run outlives the
 #          machine; call until it says "0 left"
 # Each part is cut to the time left before DEADLINE seconds; results come back through $OUT.
@@ -143,11 +145,7 @@ if [[ $1 == mw ]]; then
     --out $R/stress.json | tail -16
 fi
 
-if [[ $1 == study ]]; then
-  # A slice of the sweep, time-boxed with --stop-after: populations co-run (one CUDA stream each),
-  # checkpoint at the deadline and resume on the next call while the machine stays warm. The
-  # ledger, the results and every population's rows so far come back through $OUT, so a machine
-  # lost between calls costs only the steps since the last call.
+study_spec() {  # sets name and out; writes the run's spec to $R/$name.toml (study, study_bg)
   name=${NAME:-study}; out=/tmp/$name  # NAME, GRID: another grid (docs/study/curves_*.toml.in)
   # A run carried from an earlier machine (`tools/carry.py`; staged into /tmp/carry_in by calls of
   # their own): unpacked once, where this machine has no run of that name yet.
@@ -172,14 +170,26 @@ if [[ $1 == study ]]; then
   # COMPILE=1: every population's update through torch.compile (`compile_update`; not bit-exact)
   [[ -n $COMPILE ]] && sed -i 's/^\[loop\]$/[loop]\ncompile_update = true/' $R/$name.toml
   python -m tools.sweep --spec $R/$name.toml --out $out --dry-run | tail -6
+}
+
+collect() {  # the ledger, results and every population's rows so far, as $OUT/$name.tar.xz
+  (cd $out && tar -cf - ledger.sqlite results pops/*/attempts.jsonl pops/*/worker.log pops/*/run/metrics.parquet \
+    2>/dev/null | xz -T0 -3 > $OUT/$name.tar.xz)
+}
+
+if [[ $1 == study ]]; then
+  # A slice of the sweep, time-boxed with --stop-after: populations co-run (one CUDA stream each),
+  # checkpoint at the deadline and resume on the next call while the machine stays warm. The
+  # ledger, the results and every population's rows so far come back through $OUT, so a machine
+  # lost between calls costs only the steps since the last call.
+  study_spec
   # The sweep stops (and checkpoints) STOP_MARGIN s before the deadline and is killed KILL_MARGIN s
   # before it: the gap covers an evaluation point in progress and the checkpoint write; the rest
   # covers the status, the tarball and the pack. With CARRY=0 there is no pack: 50 and 15 suffice.
   part study $(( DEADLINE - ${KILL_MARGIN:-45} )) python -m tools.sweep --spec $R/$name.toml --out $out \
     --corun ${CORUN:-4} --stop-after $(( $(left) - ${STOP_MARGIN:-75} )) --no-progress
   st=$(python -m tools.sweep --spec $R/$name.toml --out $out --status); echo "$st" | tail -8
-  (cd $out && tar -cf - ledger.sqlite results pops/*/attempts.jsonl pops/*/worker.log pops/*/run/metrics.parquet \
-    2>/dev/null | xz -T0 -3 > $OUT/$name.tar.xz)
+  collect
   # The whole run with its newest checkpoints, so that it outlives this machine: packed in 14-MiB
   # pieces; this call brings back the first four, `fetch` calls the rest (CARRY=0, or nothing
   # pending: none).
@@ -187,6 +197,34 @@ if [[ $1 == study ]]; then
     python -m tools.carry pack $out --out /tmp/pack_$name && \
       python -m tools.carry send /tmp/pack_$name --to $OUT --max-mib 62 --max-files 5
   fi
+  ls -la $OUT
+fi
+
+if [[ $1 == study_bg ]]; then
+  # The whole sweep as one process in a session of its own (setsid), started by the first call and
+  # left running between calls while the machine stays warm: no resume, no stop margin, and it
+  # trains through the gaps between calls too. Each call waits until the sweep ends or DEADLINE
+  # draws near, then brings back the rows so far (a consistent copy of the ledger, the atomically
+  # rewritten Parquet files). A machine lost between calls loses the run: for a run that must outlive
+  # the machine, use `study` with CARRY=1.
+  name=${NAME:-study}; out=/tmp/$name
+  if [[ -s /tmp/$name.pid ]] && kill -0 "$(cat /tmp/$name.pid)" 2>/dev/null; then
+    echo "study_bg: $name running (pid $(cat /tmp/$name.pid))"
+  elif [[ ! -e /tmp/$name.pid ]]; then
+    study_spec
+    cp $R/$name.toml /tmp/$name.toml
+    setsid nohup python -m tools.sweep --spec /tmp/$name.toml --out $out --corun ${CORUN:-4} --no-progress \
+      > /tmp/$name.log 2>&1 < /dev/null &
+    echo $! > /tmp/$name.pid; echo "study_bg: $name started (pid $!)"
+  fi
+  while kill -0 "$(cat /tmp/$name.pid)" 2>/dev/null && (( $(left) > ${KILL_MARGIN:-20} )); do sleep 5; done
+  kill -0 "$(cat /tmp/$name.pid)" 2>/dev/null || echo "study_bg: $name has exited"
+  python -m tools.sweep --spec /tmp/$name.toml --out $out --status | tail -8
+  grep -v "$F" /tmp/$name.log | tail -5 > $R/${name}_sweep_tail.log
+  collect
+  # The ledger is live SQLite: the tarball holds a copy made through SQLite's backup API.
+  python3 -c "import sqlite3,sys; d=sqlite3.connect(sys.argv[2]); sqlite3.connect(sys.argv[1]).backup(d); d.close()" \
+    $out/ledger.sqlite $R/ledger.sqlite
   ls -la $OUT
 fi
 
