@@ -9,6 +9,7 @@ import sys
 import mujoco
 import numpy as np
 import pytest
+import torch
 import warp as wp
 
 from bitterwarp.tools import bench, profile
@@ -193,3 +194,27 @@ def test_gpu_job_fills_study_templates_into_valid_specs(template, tmp_path):
   runs, _ = sweep.validate(spec)
   assert spec.tasks == ("hopper-hop", "mw-reach") and spec.steps == 6000
   assert spec.steps // spec.eval_interval == 20 and runs
+
+
+def test_op_count_is_independent_of_the_population_size(tmp_path):
+  """Stacked agents share every kernel: one update launches as many ops for 4 agents as for 2
+  (tools/op_count.py), and the fused hashes count once per draw, not per int64 op. (P = 1 saves a
+  few copies: some `contiguous` and `reshape` calls are views there.)"""
+  from bitterwarp.tools import op_count
+
+  two = op_count.iteration_counts(TASK, ("none+none+none",), (0, 1), str(tmp_path / "a"))
+  four = op_count.iteration_counts(TASK, ("none+none+none",), (0, 1, 2, 3), str(tmp_path / "b"))
+  assert two["groups"] == four["groups"] == 1
+  for part in ("act", "world_step", "store", "update"):
+    assert two[part] == four[part] > 0, part
+  # Two critic-target rules stacked in one group (per-agent beta) cost a few ops, not a group's.
+  mixed = op_count.iteration_counts(TASK, ("none+none+none", "cdq+none+none"), (0, 1), str(tmp_path / "c"))
+  assert mixed["groups"] == 1 and two["update"] <= mixed["update"] < two["update"] + 20
+  # The counter sees real work: an update has far more ops than acting. Outside `iteration_counts`
+  # a draw is the ~170 int64 torch ops that CUDA runs as one fused kernel.
+  assert two["update"] > 4 * two["act"]
+  with op_count.OpCounter() as c:
+    from bitterwarp.trainer import prng
+
+    prng.draw_bits(torch.zeros(2, dtype=torch.int64), prng.Stream.ACT, 0, 64)
+  assert sum(c.ops.values()) > 100
