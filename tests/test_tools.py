@@ -218,3 +218,18 @@ def test_op_count_is_independent_of_the_population_size(tmp_path):
 
     prng.draw_bits(torch.zeros(2, dtype=torch.int64), prng.Stream.ACT, 0, 64)
   assert sum(c.ops.values()) > 100
+
+
+def test_bench_corun_rows(tmp_path, capsys):
+  """One row per task alone and one for all together, each timed over the policy iterations only
+  (past the random phase), written to the JSON file and printed as table rows."""
+  from bitterwarp.tools import bench_corun
+
+  out = tmp_path / "corun.json"
+  argv = ["--device", "cpu", "--tasks", TASK, TASK, "--configs", "none+none+none", "--seeds", "0"]
+  argv += ["--random-steps", "30", "--warm-steps", "3", "--steps", "4", "--modes", "alone", "together"]
+  assert bench_corun.main([*argv, "--out", str(out)]) == 0
+  rows = json.loads(out.read_text())["rows"]
+  assert [(r["together"], len(r["tasks"])) for r in rows] == [(False, 1), (False, 1), (True, 2)]
+  assert all(r["iterations"] == 4 and r["ms_per_iteration"] > 0 and not r["compile_update"] for r in rows)
+  assert capsys.readouterr().out.count("| together |") == 1
