@@ -222,7 +222,8 @@ if [[ $1 == study_bg ]]; then
   python -m tools.sweep --spec /tmp/$name.toml --out $out --status | tail -8
   grep -v "$F" /tmp/$name.log | tail -5 > $R/${name}_sweep_tail.log
   collect
-  # The ledger is live SQLite: the tarball holds a copy made through SQLite's backup API.
+  # The ledger is live SQLite, so the tarball's copy may be caught mid-write: res/ (results_study_bg.tar.xz)
+  # also gets a consistent one, made through SQLite's backup API.
   python3 -c "import sqlite3,sys; d=sqlite3.connect(sys.argv[2]); sqlite3.connect(sys.argv[1]).backup(d); d.close()" \
     $out/ledger.sqlite $R/ledger.sqlite
   ls -la $OUT
