@@ -73,7 +73,8 @@ def _sync(device: str) -> None:
 
 def measure(args: Args, tasks, together: bool, compile_update: bool, root: str) -> dict:
   """Builds fresh populations, warms them, and times `args.steps` policy iterations."""
-  trainers = [_trainer(args, t, f"{root}/{t}-{together}-{compile_update}", compile_update) for t in tasks]
+  tag = f"{'together' if together else 'alone'}-{'compiled' if compile_update else 'eager'}"
+  trainers = [_trainer(args, t, f"{root}/{tag}-{k}-{t}", compile_update) for k, t in enumerate(tasks)]
   warm = args.random_steps + args.warm_steps
   if together:
     loop.run_together(trainers, until=warm)
