@@ -1,5 +1,6 @@
 """tools/bench.py and tools/profile.py on the CPU with tiny sizes."""
 
+import dataclasses
 import json
 import math
 import os
@@ -230,6 +231,17 @@ def test_bench_corun_rows(tmp_path, capsys):
   argv += ["--random-steps", "30", "--warm-steps", "3", "--steps", "4", "--modes", "alone", "together"]
   assert bench_corun.main([*argv, "--out", str(out)]) == 0
   rows = json.loads(out.read_text())["rows"]
-  assert [(r["together"], len(r["tasks"])) for r in rows] == [(False, 1), (False, 1), (True, 2)]
+  assert [(r["together"], len(r["populations"])) for r in rows] == [(False, 1), (False, 1), (True, 2)]
   assert all(r["iterations"] == 4 and r["ms_per_iteration"] > 0 and not r["compile_update"] for r in rows)
   assert capsys.readouterr().out.count("| together |") == 1
+  # --split-groups: one population per task and learner group (LayerNorm does not stack with plain).
+  args = bench_corun.Args(
+    tasks=("a", "b"), configs=("none+none+none", "none+ln+res", "cdq+ln+res", "cdq+none+none")
+  )
+  assert bench_corun.populations(dataclasses.replace(args, split_groups=True)) == [
+    ("a", ("none+none+none", "cdq+none+none")),
+    ("a", ("none+ln+res", "cdq+ln+res")),
+    ("b", ("none+none+none", "cdq+none+none")),
+    ("b", ("none+ln+res", "cdq+ln+res")),
+  ]
+  assert bench_corun.populations(args) == [("a", args.configs), ("b", args.configs)]

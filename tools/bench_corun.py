@@ -3,13 +3,15 @@
     python -m tools.bench_corun --device cuda --tasks hopper-hop acrobot-swingup
 
 For each task, a population (configs x seeds, one world each, as the curve grids) is built fresh,
-run past its random phase and the graphs' capture (and the compile, with `--compile-update`), and
+run past its random phase and the graphs' capture (and the compile, in the `compiled` mode), and
 then timed over `--steps` policy iterations, the device synchronized at both ends:
 - `alone`: each task's population by itself;
 - `together`: all of them in one `run_together`, one CUDA stream each (ms per iteration of all);
 - `compiled`: each alone with `compile_update` (torch.compile of each group's update).
-No evaluation falls inside the timed span. If `together` costs about the sum of the `alone` rows,
-the populations' kernels do not overlap on the GPU; about the largest, they do.
+With `--split-groups`, every learner group (the configs that stack into one set of weights) is a
+population of its own: more, shorter chains to overlap, but a world step per group instead of
+one per task. No evaluation falls inside the timed span. If `together` costs about the sum of the
+`alone` rows, the populations' kernels do not overlap on the GPU; about the largest, they do.
 """
 
 from __future__ import annotations
@@ -22,15 +24,17 @@ import time
 import torch
 import tyro
 
-from bitterwarp.trainer import loop
+from bitterwarp.trainer import config, loop
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
   tasks: tuple[str, ...] = ("hopper-hop", "acrobot-swingup")
-  """One population per task."""
+  """One population per task (or per task and learner group, `split_groups`)."""
   configs: tuple[str, ...] = ("none+none+none", "none+ln+res", "cdq+ln+res")
-  """Configs of every population."""
+  """Configs of every task."""
+  split_groups: bool = False
+  """One population per task and learner group instead of one per task."""
   seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
   """Seeds of every population."""
   random_steps: int = 1000
@@ -47,10 +51,19 @@ class Args:
   """JSON file for the rows ('': none)."""
 
 
-def _trainer(args: Args, task: str, out_dir: str, compile_update: bool) -> loop.Trainer:
+def populations(args: Args) -> list[tuple[str, tuple[str, ...]]]:
+  """(task, configs) of every population."""
+  if not args.split_groups:
+    return [(t, tuple(args.configs)) for t in args.tasks]
+  stacks = config.stack_groups(config.parse_many(list(args.configs)))
+  return [(t, tuple(args.configs[i] for i in idx)) for t in args.tasks for idx in stacks]
+
+
+def _trainer(args: Args, pop, out_dir: str, compile_update: bool) -> loop.Trainer:
+  task, configs = pop
   cfg = loop.TrainConfig(
     task=task,
-    configs=args.configs,
+    configs=configs,
     seeds=args.seeds,
     total_steps=10**9,  # never reached: `run(until=...)` stops it, so no final evaluation
     random_steps=args.random_steps,
@@ -71,10 +84,11 @@ def _sync(device: str) -> None:
     torch.cuda.synchronize()
 
 
-def measure(args: Args, tasks, together: bool, compile_update: bool, root: str) -> dict:
-  """Builds fresh populations, warms them, and times `args.steps` policy iterations."""
+def measure(args: Args, pops, together: bool, compile_update: bool, root: str) -> dict:
+  """Builds fresh populations (task, configs), warms them, and times `args.steps` policy iterations."""
   tag = f"{'together' if together else 'alone'}-{'compiled' if compile_update else 'eager'}"
-  trainers = [_trainer(args, t, f"{root}/{tag}-{k}-{t}", compile_update) for k, t in enumerate(tasks)]
+  trainers = [_trainer(args, p, f"{root}/{tag}-{k}-{p[0]}", compile_update) for k, p in enumerate(pops)]
+  names = [f"{t} ({' '.join(c)})" if args.split_groups else t for t, c in pops]
   warm = args.random_steps + args.warm_steps
   if together:
     loop.run_together(trainers, until=warm)
@@ -94,29 +108,32 @@ def measure(args: Args, tasks, together: bool, compile_update: bool, root: str) 
   _sync(args.device)
   wall = time.perf_counter() - t0
   return {
-    "tasks": list(tasks),
+    "populations": names,
     "together": together,
     "compile_update": compile_update,
     "iterations": args.steps,
     "ms_per_iteration": 1e3 * wall / args.steps,
-    "fallbacks": {t: tr.fallbacks() for t, tr in zip(tasks, trainers, strict=True)},
+    "fallbacks": {n: tr.fallbacks() for n, tr in zip(names, trainers, strict=True)},
   }
 
 
 def main(argv=None) -> int:
   args = tyro.cli(Args, args=argv)
   rows = []
+  pops = populations(args)
   with tempfile.TemporaryDirectory() as root:
     for mode in args.modes:
       if mode == "together":
-        rows.append(measure(args, args.tasks, True, False, root))
+        mine = [measure(args, pops, True, False, root)]
       else:
-        for t in args.tasks:
-          rows.append(measure(args, (t,), False, mode == "compiled", root))
-      for r in rows[-(1 if mode == "together" else len(args.tasks)) :]:
-        label = "together" if r["together"] else ("compiled" if r["compile_update"] else "alone")
-        fb = {t: f for t, f in r["fallbacks"].items() if f}
-        print(f"| {label} | {', '.join(r['tasks'])} | {r['ms_per_iteration']:.3f} | {fb or ''} |", flush=True)
+        mine = [measure(args, [p], False, mode == "compiled", root) for p in pops]
+      for r in mine:
+        fb = {n: f for n, f in r["fallbacks"].items() if f}
+        print(
+          f"| {mode} | {' + '.join(r['populations'])} | {r['ms_per_iteration']:.3f} | {fb or ''} |",
+          flush=True,
+        )
+      rows += mine
   if args.out:
     with open(args.out, "w") as f:
       json.dump({"args": dataclasses.asdict(args), "rows": rows}, f, indent=1)
