@@ -8,6 +8,8 @@ then timed over `--steps` policy iterations, the device synchronized at both end
 - `alone`: each task's population by itself;
 - `together`: all of them in one `run_together`, one CUDA stream each (ms per iteration of all);
 - `compiled`: each alone with `compile_update` (torch.compile of each group's update).
+The timed span ends as `run(until=...)` does, with each population's checkpoint write (a small
+replay here; about 0.4 s for hopper-hop's 15 agents on a 2-core CPU), so a row is an upper bound.
 With `--split-groups`, every learner group (the configs that stack into one set of weights) is a
 population of its own: more, shorter chains to overlap, but a world step per group instead of
 one per task. No evaluation falls inside the timed span. If `together` costs about the sum of the
@@ -20,6 +22,7 @@ import dataclasses
 import json
 import tempfile
 import time
+from typing import Literal
 
 import torch
 import tyro
@@ -43,7 +46,7 @@ class Args:
   """Policy iterations before the timed span (graph capture, compile)."""
   steps: int = 2000
   """Timed policy iterations."""
-  modes: tuple[str, ...] = ("alone", "together", "compiled")
+  modes: tuple[Literal["alone", "together", "compiled"], ...] = ("alone", "together", "compiled")
   """Which of alone, together, compiled to run."""
   device: str = "cuda"
   """Device."""
