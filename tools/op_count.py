@@ -8,8 +8,8 @@ update of all config groups) and the Warp launches of one world step:
   backward ops are counted where `autograd.grad` runs them;
 - the counter-based hashes (`prng.draw_bits`, the replay's `hash_u32`) count as one op each, as
   on CUDA, where each is one fused kernel (`prng.checked`); on the CPU they are ~170 int64 ops;
-- Warp launches through wrappers of `wp.launch`, `wp.launch_tiled` and Warp's copies and fills,
-  as `tools.profile` times them. Solver loops run on the host here (`capture_while` on CUDA), so
+- Warp launches, copies and fills through `tools.profile`'s `HostLaunchTimer` (Warp's helpers
+  that launch inside one are counted once). Solver loops run on the host here (`capture_while` on CUDA), so
   their count is that of the state stepped.
 
 A CPU op count is a proxy for the CUDA kernel count, not the same number: a few CUDA ops launch
@@ -26,9 +26,9 @@ import tempfile
 
 import torch
 import tyro
-import warp as wp
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from bitterwarp.tools import profile
 from bitterwarp.trainer import prng, replay
 from bitterwarp.trainer.loop import TrainConfig, Trainer
 
@@ -86,29 +86,10 @@ def count_torch(fn) -> int:
 
 
 def count_warp(fn) -> int:
-  """Warp launches, copies and fills that `fn()` makes."""
-  n = [0]
-  names = ("launch", "launch_tiled", "copy")
-  saved = {k: getattr(wp, k) for k in names}
-  saved_zero, saved_fill = wp.array.zero_, wp.array.fill_
-
-  def counting(f):
-    def g(*a, **k):
-      n[0] += 1
-      return f(*a, **k)
-
-    return g
-
-  try:
-    for k in names:
-      setattr(wp, k, counting(saved[k]))
-    wp.array.zero_, wp.array.fill_ = counting(saved_zero), counting(saved_fill)
+  """Warp launches, copies and fills that `fn()` makes (`tools.profile.HostLaunchTimer`'s records)."""
+  with profile.HostLaunchTimer() as timer:
     fn()
-  finally:
-    for k in names:
-      setattr(wp, k, saved[k])
-    wp.array.zero_, wp.array.fill_ = saved_zero, saved_fill
-  return n[0]
+  return len(timer.records)
 
 
 def iteration_counts(task: str, configs, seeds, out_dir: str) -> dict[str, int]:
