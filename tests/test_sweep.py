@@ -8,6 +8,7 @@ least 5 times (process group: driver and worker) and with a Ray run (local insta
 which one Ray worker is killed mid-population.
 """
 
+import dataclasses
 import json
 import os
 import random
@@ -191,6 +192,25 @@ def test_packing_respects_max_pop_and_the_memory_plan():
   assert len(plans) == 10 and max(p.n_agents for p in plans) == 2
   with pytest.raises(sweep.SpecError, match=r"lower --loop.replay-capacity, or raise --memory-gb"):
     sweep.pack(runs, spec, device_bytes=per_agent)
+
+
+def test_split_groups_packs_one_population_per_learner_group():
+  cfgs = ("none+none+none", "none+ln+res", "cdq+ln+res", "cdq+none+res")
+  spec = _spec(configs=cfgs, seeds=(0, 1), split_groups=True)
+  runs, _ = sweep.validate(spec)
+  plans = sweep.pack(runs, spec, device_bytes=10**12)
+  # none+none+none and cdq+none+res share a network and gradient step; the two +ln+ configs another.
+  assert [p.configs for p in plans] == [("none+none+none", "cdq+none+res"), ("none+ln+res", "cdq+ln+res")]
+  assert sorted(r.run_id for p in plans for r in p.runs()) == sorted(r.run_id for r in runs)
+  # max_pop still caps each group's population; without stacking, every config is a group.
+  capped = sweep.pack(runs, dataclasses.replace(spec, max_pop=2), device_bytes=10**12)
+  assert [p.configs for p in capped] == [
+    (c,) for c in ("none+none+none", "cdq+none+res", "none+ln+res", "cdq+ln+res")
+  ]
+  solo = _spec(configs=cfgs, seeds=(0, 1), split_groups=True, loop={"stack_configs": False})
+  assert [p.configs for p in sweep.pack(runs, solo, device_bytes=10**12)] == [(c,) for c in cfgs]
+  whole = sweep.pack(runs, dataclasses.replace(spec, split_groups=False), device_bytes=10**12)
+  assert [p.configs for p in whole] == [cfgs]
 
 
 def test_ledger_settings_clash_and_kill_mid_transaction(tmp_path):

@@ -167,6 +167,9 @@ study_spec() {  # sets name and out; writes the run's spec to $R/$name.toml (stu
   # (placeholders outside comments only: the templates' header comments name them)
   sed -e "/^#/!s/@STEPS@/$steps/" -e "/^#/!s/@RANDOM@/$rnd/" -e "/^#/!s/@TASKS@/${TASKS:-\"hopper-hop\", \"acrobot-swingup\", \"mw-reach\", \"mw-push\"}/" -e "/^#/!s/@EVAL@/$(( steps / 20 ))/" -e "/^#/!s/@CKPT@/$(( steps / 4 ))/" -e "/^#/!s/@SCALE@/$(python3 -c "print($steps / 1e6)")/" \
     ${GRID:-docs/study/grid.toml.in} > $R/$name.toml
+  # SPLIT=1: one population per task and learner group (`split_groups`): more, shorter chains of
+  # small kernels, co-run on streams of their own (CORUN as many)
+  [[ -n $SPLIT ]] && sed -i 's/^max_pop = .*/&\nsplit_groups = true/' $R/$name.toml
   # COMPILE=1: every population's update through torch.compile (`compile_update`; not bit-exact)
   [[ -n $COMPILE ]] && sed -i 's/^\[loop\]$/[loop]\ncompile_update = true/' $R/$name.toml
   python -m tools.sweep --spec $R/$name.toml --out $out --dry-run | tail -6

@@ -162,6 +162,10 @@ class SweepSpec:
   """Env steps per agent between evaluation points (the report's score needs at least 10)."""
   max_pop: int = 0
   """Most agents per population; 0: only the memory plan limits it."""
+  split_groups: bool = False
+  """One population per learner group (the configs that stack into one set of weights,
+  `config.stack_key`) instead of one per task and RR: more, shorter chains of small kernels to co-run
+  (`--corun`), each with a world step of its own. Agents compute the same either way."""
   memory_gb: float = 0.0
   """Memory of one device to plan populations for, in GB; 0: measured here (a GPU's free memory, or
   the host's available memory divided among the CPU workers)."""
@@ -390,6 +394,19 @@ def _chunks(items: Sequence, size: int) -> list[tuple]:
   return out
 
 
+def _split(
+  rects: dict[tuple[int, ...], list[str]], spec: SweepSpec
+) -> list[tuple[tuple[int, ...], list[str]]]:
+  """(seeds, configs) rectangles, each cut into its learner groups where `spec.split_groups`."""
+  if not spec.split_groups:
+    return list(rects.items())
+  out = []
+  for seeds, configs in rects.items():
+    stacks = config.stack_groups(config.parse_many(configs), spec.loop.stack_configs)
+    out += [(seeds, [configs[i] for i in idx]) for idx in stacks]
+  return out
+
+
 def pack(runs: Sequence[Run], spec: SweepSpec, device_bytes: int) -> list[PopulationPlan]:
   """Packs runs into populations (rectangles configs x seeds of one task and RR).
 
@@ -423,7 +440,7 @@ def pack(runs: Sequence[Run], spec: SweepSpec, device_bytes: int) -> list[Popula
     rects: dict[tuple[int, ...], list[str]] = {}
     for c, seeds in by_config.items():
       rects.setdefault(tuple(seeds), []).append(c)
-    for seeds, configs in rects.items():
+    for seeds, configs in _split(rects, spec):
       seed_chunks = _chunks(seeds, cap) if len(seeds) > cap else [seeds]
       per = max(cap // len(seed_chunks[0]), 1)
       for sc in seed_chunks:
