@@ -228,7 +228,8 @@ def test_bench_corun_rows(tmp_path, capsys):
 
   out = tmp_path / "corun.json"
   argv = ["--device", "cpu", "--tasks", TASK, TASK, "--configs", "none+none+none", "--seeds", "0"]
-  argv += ["--random-steps", "30", "--warm-steps", "3", "--steps", "4", "--modes", "alone", "together"]
+  argv += ["--random-steps", "30", "--warm-steps", "3", "--steps", "4", "--val-every", "2"]
+  argv += ["--modes", "alone", "together"]
   assert bench_corun.main([*argv, "--out", str(out)]) == 0
   rows = json.loads(out.read_text())["rows"]
   assert [(r["together"], len(r["populations"])) for r in rows] == [(False, 1), (False, 1), (True, 2)]

@@ -46,6 +46,8 @@ class Args:
   """Policy iterations before the timed span (graph capture, compile)."""
   steps: int = 2000
   """Timed policy iterations."""
+  val_every: int = 1
+  """Iterations per validation-world step (`TrainConfig.val_every`; the curve grids: 4)."""
   modes: tuple[Literal["alone", "together", "compiled"], ...] = ("alone", "together", "compiled")
   """Which of alone, together, compiled to run."""
   device: str = "cuda"
@@ -73,6 +75,7 @@ def _trainer(args: Args, pop, out_dir: str, compile_update: bool) -> loop.Traine
     eval_interval=10**9,
     checkpoint_interval=10**9,
     replay_capacity=args.random_steps + args.warm_steps + args.steps + 1000,
+    val_every=args.val_every,
     device=args.device,
     out_dir=out_dir,
     progress=False,

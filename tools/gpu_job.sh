@@ -9,6 +9,7 @@
 #   study  a time-boxed slice of the GPU study (docs/study/); repeat while the machine is warm
 #   study_bg  the same study as one background process that runs on between calls; each call
 #          waits and brings back the rows so far (no resume or stop margins; dies with the machine)
+#   corun  co-run speed of the DMC curve grid's populations, whole and split into learner groups
 #   fetch  the next pieces of the run that `study` packed (tools/carry.py): the run outlives the
 #          machine; call until it says "0 left"
 # Each part is cut to the time left before DEADLINE seconds; results come back through $OUT.
@@ -179,6 +180,15 @@ collect() {  # the ledger, results and every population's rows so far, as $OUT/$
   (cd $out && tar -cf - ledger.sqlite results pops/*/attempts.jsonl pops/*/worker.log pops/*/run/metrics.parquet \
     2>/dev/null | xz -T0 -3 > $OUT/$name.tar.xz)
 }
+
+if [[ $1 == corun ]]; then
+  # Populations co-run side by side: the DMC curve grid whole (one population per task), then split
+  # into its learner groups (`--split-groups`, the sweep's SPLIT=1), at the grid's val_every
+  for s in whole split; do
+    part corun_$s 150 python -m tools.bench_corun --device cuda --modes together --val-every 4 \
+      $([[ $s == split ]] && echo --split-groups) --out $R/corun_$s.json | grep "^|"
+  done
+fi
 
 if [[ $1 == study ]]; then
   # A slice of the sweep, time-boxed with --stop-after: populations co-run (one CUDA stream each),
