@@ -1,6 +1,7 @@
 """Population independence through the whole loop: an agent trained inside a mixed population
 ends with bit-identical parameters and evaluation rows to the same agent trained alone (CPU, one
-torch thread; the soft Monte-Carlo return to an ulp, see the stacking test). World streams are keyed by agent seed, learner and replay streams by agent seed.
+torch thread; the soft Monte-Carlo return to an ulp, see the stacking test). World streams are
+keyed by agent seed, learner and replay streams by agent seed.
 """
 
 import numpy as np
@@ -125,9 +126,10 @@ def test_stacked_configs_equal_one_group_per_config(tmp_path):
     for k in ("return", "env_steps", "updates", "critic_loss", "mc_return", "q_states", "dormant_critic"):
       if k in rs:
         assert rs[k] == ra[k] or (rs[k] != rs[k] and ra[k] != ra[k]), (key(rs), k, rs[k], ra[k])
-    # The soft return's log-probs of a few rollout actions per agent: torch's vectorized softplus
-    # and log1p differ from their scalar tail loop by an ulp on some CPUs (AVX2 EPYC: 1 of 8 values),
-    # and which agents' values fall in the tail depends on the group's size. The actions, states and
-    # plain returns above stay bit-identical, as do the parameters (batch-256 tensors fill vectors).
+    # The soft return adds the log-probs of a few rollout actions per agent. torch's vectorized
+    # softplus and log1p differ from their scalar tail loop by an ulp in some values on some CPUs
+    # (seen on an AVX2 AMD EPYC, not on the Intel Xeon before it), and which agents' values fall in
+    # the tail depends on the group's size. The plain return and Q above stay bit-identical, as do
+    # the parameters (the updates' batch-256 tensors fill whole vectors).
     for k in ("mc_soft_return", "overestimation"):
       np.testing.assert_allclose(rs[k], ra[k], rtol=1e-6, atol=1e-6, err_msg=f"{key(rs)} {k}")
