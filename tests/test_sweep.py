@@ -513,14 +513,21 @@ def test_ray_backend_survives_a_killed_worker(reference, spec_file, tmp_path):
     assert conn.execute("SELECT SUM(attempts) FROM populations").fetchone()[0] == 3
 
 
+# `--stop-after` budgets (s) of successive calls. They double, so each call gets further than the
+# last whatever the CPU: worker start-up (imports, kernel load, restore) takes most of a 12 s call
+# on a slow one, and a fixed 12 s left 12 calls short of the end (CI, 2026-12-18). The first is
+# far below the grid's run time, so at least one call stops mid-run on a fast CPU too.
+_STOP_BUDGETS = (12, 24, 48, 96, 192, 384)
+
+
 def test_corun_with_stop_after_resumes_to_the_reference_results(reference, spec_file, tmp_path):
   """Both populations co-run in one worker (`--corun 2`), the call stops at `--stop-after` with
   checkpoints (exit 3, no failure counted), and reruns resume: the results equal the reference's."""
   ref_out, ref_table = reference
   out, log_path = tmp_path / "sweep", tmp_path / "log.txt"
   codes = []
-  for _ in range(12):
-    codes.append(_run(_cmd(spec_file, out, "--corun", "2", "--stop-after", "12"), log_path))
+  for budget in _STOP_BUDGETS:
+    codes.append(_run(_cmd(spec_file, out, "--corun", "2", "--stop-after", str(budget)), log_path))
     if codes[-1] != 3:
       break
   assert codes[-1] == 0 and 3 in codes, (codes, _log_tail(log_path))
@@ -546,8 +553,8 @@ def test_sweep_carried_between_machines_resumes_to_the_reference_results(referen
   ref_out, ref_table = reference
   out, log_path = tmp_path / "m0" / "sweep", tmp_path / "log.txt"
   codes = []
-  for k in range(12):
-    codes.append(_run(_cmd(spec_file, out, "--corun", "2", "--stop-after", "12"), log_path))
+  for k, budget in enumerate(_STOP_BUDGETS):
+    codes.append(_run(_cmd(spec_file, out, "--corun", "2", "--stop-after", str(budget)), log_path))
     if codes[-1] != 3:
       break
     carry.pack(out, tmp_path / f"pack{k}", piece_mib=0.5)
