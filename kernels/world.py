@@ -362,7 +362,9 @@ class World:
       njmax: constraint rows per world; default: the task's.
       sync_every: control steps between automatic `sync()` calls (pool refill, overflow check);
         default: the episode length (a world then consumes at most one pool entry per sync).
-      capture: capture the step as one CUDA graph on GPU devices.
+      capture: capture the step as one Warp graph: a CUDA graph on GPUs, an APIC graph that
+        Warp replays in C++ on the CPU (bit-identical to uncaptured steps, and 2-20x faster
+        there, where Python's per-launch cost dominates: docs/benchmarks.md).
       episode_len: control steps per episode; default: the task's time limit.
       rng_keys: per-world keys of the random streams (N ints); default: the world indices. A
         caller that lays out many agents gives each world a key derived from its agent's seed,
@@ -435,7 +437,7 @@ class World:
       self.pool_stale = wp.zeros(n, dtype=bool)
     self.torch = _TorchViews(self)
     self._graph = None
-    self._capture = capture and self.device.is_cuda
+    self._capture = capture
     self._steps_since_sync = 0
     self.task.prepare(self)
     self._reset_pairs = self._collect_reset_pairs()
