@@ -82,7 +82,7 @@ class Task:
 
     A task object serves several worlds (the trainer's training, validation and evaluation worlds),
     so nothing per world or per device may live in a plain task attribute: the next world's
-    `prepare` would replace it while this world's captured CUDA graph still holds the old arrays'
+    `prepare` would replace it while this world's captured graph (CUDA or CPU) still holds the old arrays'
     addresses (2026-12-13, on the GPU: an illegal memory access in the trainer's first step).
     """
     store = self.__dict__.setdefault("_kept", weakref.WeakKeyDictionary())

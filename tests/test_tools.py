@@ -50,8 +50,11 @@ def test_bench_main(tmp_path, capsys):
       "sync_amortized_us_per_ctrl_step",
       "env_step_thread_cpu_ms",
       "raw_step_thread_cpu_ms",
+      "env_uncaptured_step_ms",
+      "capture_speedup",
     ):
       assert _positive_finite(r[key]), (key, r[key])
+    np.testing.assert_allclose(r["capture_speedup"], r["env_uncaptured_step_ms"] / r["env_step_ms"])
     assert r["n_substeps"] == 1 and r["sync_every"] == 1000
     np.testing.assert_allclose(r["env_phys_steps_per_s"], r["env_ctrl_steps_per_s"] * r["n_substeps"])
     np.testing.assert_allclose(r["env_ctrl_steps_per_s"], r["nworld"] / (r["env_step_ms"] / 1e3))

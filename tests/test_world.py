@@ -82,8 +82,13 @@ class _TerminatingCartpole(Cartpole):
 
   def reward(self, world):
     super().reward(world)
-    wp.launch(_terminate_world0, dim=world.nworld, inputs=[world.steps], outputs=[world.terminated],
-              device=world.device)
+    wp.launch(
+      _terminate_world0,
+      dim=world.nworld,
+      inputs=[world.steps],
+      outputs=[world.terminated],
+      device=world.device,
+    )
 
 
 def test_termination_is_not_truncation(device):
@@ -239,7 +244,7 @@ def _task_arrays(task) -> dict[str, int]:
 )
 def test_worlds_sharing_a_task_keep_their_own_arrays(name, device):
   """The trainer builds its training, validation and evaluation worlds from one task object. A
-  later world's `prepare` must leave every array an earlier world uses in place (a captured CUDA
+  later world's `prepare` must leave every array an earlier world uses in place (a captured
   graph holds their addresses: replacing them was an illegal memory access on the GPU), and the
   first world steps exactly as it would alone."""
   task = tasks.make(name)
@@ -256,3 +261,30 @@ def test_worlds_sharing_a_task_keep_their_own_arrays(name, device):
     first.step(a)
     alone.step(a)
   np.testing.assert_array_equal(first.torch.obs.cpu().numpy(), alone.torch.obs.cpu().numpy())
+
+
+@pytest.mark.parametrize(
+  "name", ["cartpole-swingup", "hopper-hop", "humanoid-walk", "mw-reach", "mw-coffee-push"]
+)
+def test_captured_step_equals_uncaptured(name, device):
+  """The step is one captured Warp graph on every device (on the CPU, Warp's APIC graph replayed
+  in C++). Across auto-resets and pool refills it gives exactly what launching every kernel from
+  Python gives: hopper has contacts, humanoid a rejection-sampled pool, MetaWorld the mocap
+  action and task reset hooks, coffee-push a per-world model field."""
+  T, episode_len = 14, 5
+  worlds = [
+    World(tasks.make(name), 3, device=device, seed=7, episode_len=episode_len, sync_every=3, capture=c)
+    for c in (True, False)
+  ]
+  assert worlds[0]._graph is not None and worlds[1]._graph is None
+  for step in range(T):
+    a = _fixed_actions(step, 3, worlds[0].spec.act_dim).to(worlds[0].torch.actions.device)
+    views = []
+    for w in worlds:
+      w.step(a)
+      v = w.torch
+      views.append([x.cpu().numpy() for x in (v.obs, v.final_obs, v.reward, v.done, v.truncated)])
+      views[-1] += [w.d.qpos.numpy(), w.d.qvel.numpy(), w.episode.numpy()]
+    for got, want in zip(*views, strict=True):
+      np.testing.assert_array_equal(got, want, err_msg=f"step {step}")
+  assert worlds[0].episode.numpy().min() >= T // episode_len  # every world reset along the way

@@ -1,16 +1,19 @@
 """Throughput of the batched env step against raw mujoco_warp (and, on the CPU, C MuJoCo).
 
 For every task and world count it measures:
-- the env step: `World.step` (one captured graph on CUDA) *including* `world.random_actions()`
-  (one small kernel launched before each step), with the periodic `sync()` kept out (its cost
-  is reported on its own, amortized over the default sync interval);
+- the env step: `World.step` (one captured Warp graph: a CUDA graph on GPUs, an APIC graph
+  replayed in C++ on the CPU) *including* `world.random_actions()` (one small kernel launched
+  before each step), with the periodic `sync()` kept out (its cost is reported on its own,
+  amortized over the default sync interval);
+- the same env step uncaptured (`World(..., capture=False)`, every kernel launched from Python),
+  side by side: captured/uncaptured is what the graph buys (`--no-uncaptured` skips it);
 - raw `mjw.step` of the same model and nworld (its own `mjw.make_data`, same nconmax/njmax,
-  started from the env's initial states, random ctrl drawn before each timed repeat); on CUDA one
+  started from the env's initial states, random ctrl drawn before each timed repeat); one
   `mjw.step` captured in a graph and replayed with `wp.capture_launch`, as mujoco_warp's own
   benchmark does;
 - the env's physics alone on its own trajectory: the same random actions and action mapping
   (ctrl clipping, or MetaWorld's mocap), then the task's substeps of `mjw.step`, on the world's
-  own Data, one captured graph per control step on CUDA, nothing else (no `step1`, task kernels,
+  own Data, one captured graph per control step, nothing else (no `step1`, task kernels,
   bookkeeping or resets). Unlike raw, it follows the states the env visits, so env/physics is
   the cost of what the env adds;
 - the cost of refilling the initial-state pool: `world.sync()` after every world reset, and
@@ -70,6 +73,8 @@ class Config:
   """untimed control steps before timing (kernels compile on first use)"""
   device: str | None = None
   """Warp device, e.g. "cpu" or "cuda:0" (default: Warp's preferred device)"""
+  uncaptured: bool = True
+  """also time the env step uncaptured (`capture=False`) and report the graph's speedup"""
   skip_dm_control: bool = False
   """skip the CPU references (dm_control env.step and C mujoco.mj_step)"""
   reference_steps: int = 200
@@ -198,6 +203,7 @@ def bench_world(task_name: str, nworld: int, device: wp.Device, cfg: Config) -> 
   t_env, cpu_env = t_env / steps, cpu_env / steps
   overflow_worlds = int(np.count_nonzero(world.sticky_overflow.numpy() & int(world_lib.BUFFER_OVERFLOW)))
 
+  uncaptured = _bench_uncaptured(task, nworld, steps, device, cfg) if cfg.uncaptured else None
   raw = _bench_raw(world, steps * n_sub, device, cfg)
   physics = _bench_physics(world, steps, device, cfg)
 
@@ -240,7 +246,21 @@ def bench_world(task_name: str, nworld: int, device: wp.Device, cfg: Config) -> 
     "sync_amortized_fraction": t_sync / sync_every / t_env,
     "overflow_worlds": overflow_worlds,
     "raw_overflow_worlds": raw["overflow_worlds"],
+    **(
+      {"env_uncaptured_step_ms": uncaptured * 1e3, "capture_speedup": uncaptured / t_env}
+      if uncaptured is not None
+      else {}
+    ),
   }
+
+
+def _bench_uncaptured(task, nworld: int, steps: int, device: wp.Device, cfg: Config) -> float:
+  """Seconds per env step of the same world built with `capture=False` (the module docstring)."""
+  world = world_lib.World(task, nworld, device=device.alias, seed=cfg.seed, capture=False)
+  world.sync_every = 1 << 62
+  step_env(world, cfg.warmup)
+  wall, _ = median_times(lambda: step_env(world, steps), cfg.repeats, device)
+  return wall / steps
 
 
 @wp.kernel(enable_backward=False)
@@ -271,13 +291,10 @@ def _bench_physics(world: world_lib.World, steps: int, device: wp.Device, cfg: C
 
   with wp.ScopedDevice(device):
     body()
-    if device.is_cuda:
-      with wp.ScopedCapture(device=device) as cap:
-        body()
-      graph = cap.graph
-      one = lambda: wp.capture_launch(graph)
-    else:
-      one = body
+    with wp.ScopedCapture(device=device) as cap:
+      body()
+    graph = cap.graph
+    one = lambda: wp.capture_launch(graph)
 
     def run():
       for _ in range(steps):
@@ -310,13 +327,10 @@ def _bench_raw(world: world_lib.World, nsteps: int, device: wp.Device, cfg: Conf
     new_ctrl()
     for _ in range(cfg.warmup):
       mjw.step(m, d)  # compiles; the capture below needs loaded modules
-    if device.is_cuda:
-      with wp.ScopedCapture(device=device) as cap:
-        mjw.step(m, d)
-      graph = cap.graph
-      one = lambda: wp.capture_launch(graph)
-    else:
-      one = lambda: mjw.step(m, d)
+    with wp.ScopedCapture(device=device) as cap:
+      mjw.step(m, d)
+    graph = cap.graph
+    one = lambda: wp.capture_launch(graph)
 
     def run():
       for _ in range(nsteps):
@@ -444,6 +458,9 @@ def markdown(result: dict) -> str:
     "sample_initial ms",
     "sync us/ctrl step",
   ]
+  with_unc = any("capture_speedup" in r for r in result["rows"])
+  if with_unc:
+    header += ["uncaptured env ms", "captured/uncaptured speedup"]
   on_cpu = env["device"] == "cpu"
   if on_cpu:
     header.append("core share")
@@ -465,6 +482,11 @@ def markdown(result: dict) -> str:
         fmt(r["sample_initial_ms"]),
         f"{fmt(r['sync_amortized_us_per_ctrl_step'])} (every {r['sync_every']})",
       ]
+      + (
+        [fmt(r.get("env_uncaptured_step_ms")), f"{r.get('capture_speedup', float('nan')):.2f}"]
+        if with_unc
+        else []
+      )
       + ([f"{r['env_step_thread_cpu_ms'] / r['env_step_ms']:.2f}"] if on_cpu else [])
     )
   lines.append(markdown_table(header, rows))

@@ -9,8 +9,9 @@ update of all config groups) and the Warp launches of one world step:
 - the counter-based hashes (`prng.draw_bits`, the replay's `hash_u32`) count as one op each, as
   on CUDA, where each is one fused kernel (`prng.checked`); on the CPU they are ~170 int64 ops;
 - Warp launches, copies and fills through `tools.profile`'s `HostLaunchTimer` (Warp's helpers
-  that launch inside one are counted once). Solver loops run on the host here (`capture_while` on CUDA), so
-  their count is that of the state stepped.
+  that launch inside one are counted once), launched from Python (`World._step_body`): the world's
+  step is one captured graph on the CPU too, which launches nothing from Python. Solver loops run
+  on the host here (`capture_while` on CUDA), so their count is that of the state stepped.
 
 A CPU op count is a proxy for the CUDA kernel count, not the same number: a few CUDA ops launch
 more than one kernel (cuBLAS, reductions) and fused optimizer ops launch one per tensor list.
@@ -26,6 +27,7 @@ import tempfile
 
 import torch
 import tyro
+import warp as wp
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from bitterwarp.tools import profile
@@ -92,6 +94,13 @@ def count_warp(fn) -> int:
   return len(timer.records)
 
 
+def _step_uncaptured(world, actions) -> None:
+  """One world step with every launch from Python: what the step's captured graph replays."""
+  world.torch.actions.copy_(actions)
+  with wp.ScopedDevice(world.device):
+    world._step_body()
+
+
 def iteration_counts(task: str, configs, seeds, out_dir: str) -> dict[str, int]:
   """Op counts of one policy iteration's parts for a population on the CPU."""
   cfg = TrainConfig(
@@ -118,7 +127,7 @@ def iteration_counts(task: str, configs, seeds, out_dir: str) -> dict[str, int]:
     out = {
       "groups": len(t.groups),
       "act": count_torch(g["act_train_policy"]),
-      "world_step": count_warp(lambda: t.world.step(t._train.act)),
+      "world_step": count_warp(lambda: _step_uncaptured(t.world, t._train.act)),
       "store": count_torch(g["store_train_policy"]),
       "update": count_torch(t._update_once),
     }
