@@ -363,8 +363,8 @@ class World:
       sync_every: control steps between automatic `sync()` calls (pool refill, overflow check);
         default: the episode length (a world then consumes at most one pool entry per sync).
       capture: capture the step as one Warp graph: a CUDA graph on GPUs, an APIC graph that
-        Warp replays in C++ on the CPU (bit-identical to uncaptured steps, and 2-20x faster
-        there, where Python's per-launch cost dominates: docs/benchmarks.md).
+        Warp replays in C++ on the CPU (bit-identical to uncaptured steps, and 1.1-91x faster
+        there, most where Python's per-launch cost dominates: docs/benchmarks.md).
       episode_len: control steps per episode; default: the task's time limit.
       rng_keys: per-world keys of the random streams (N ints); default: the world indices. A
         caller that lays out many agents gives each world a key derived from its agent's seed,
