@@ -146,10 +146,10 @@ def _run(tmp_path, name, **kw):
 
 def test_loop_graphs_and_streams_match_eager(tmp_path):
   torch.backends.cuda.matmul.allow_tf32 = False
-  eager, r_eager, _ = _run(tmp_path, "eager", cuda_graphs=False, concurrent_groups=False)
-  graph, r_graph, used = _run(tmp_path, "graph", cuda_graphs=True, concurrent_groups=False)
-  both, r_both, used2 = _run(tmp_path, "both", cuda_graphs=True, concurrent_groups=True)
-  for part in ("update", "act_train_policy", "store_train_policy", "store_val"):
+  eager, r_eager, _ = _run(tmp_path, "eager", cuda_graphs=False, concurrent=False)
+  graph, r_graph, used = _run(tmp_path, "graph", cuda_graphs=True, concurrent=False)
+  both, r_both, used2 = _run(tmp_path, "both", cuda_graphs=True, concurrent=True)
+  for part in ("update", "act_train_policy", "store_train", "store_val"):
     assert used[part][0] and used2[part][0], (part, used[part], used2[part])
   for g, (a, b, c) in enumerate(zip(eager, graph, both, strict=True)):
     assert torch.isfinite(a).all(), g

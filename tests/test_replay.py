@@ -240,3 +240,34 @@ def test_state_dict_round_trip(device):
 def test_sample_before_add_raises(device):
   with pytest.raises(RuntimeError, match="before any add"):
     _make(1, 1, 8, device).sample(4)
+
+
+@pytest.mark.parametrize("npop,nenv,capacity", [(1, 1, 24), (3, 2, 30)])
+def test_snapshot_sample_reads_nothing_the_next_add_writes(device, npop, nenv, capacity):
+  """A snapshot sample is the same whether the next add ran before it or not (so the two may run
+  at once), never picks the slots that add writes, and is a plain sample until k + 1 wraps."""
+  worlds = FakeWorlds(range(npop), nenv, max_len=4)
+  buf = _make(npop, nenv, capacity, device)
+  c = buf.sub_capacity
+  wrapped = False
+  for step in range(4 * capacity // nenv):  # wraps the ring a few times
+    buf.add(*[a.to(device) for a in worlds.step()])
+    wrapped |= bool((buf.head + 2 > c).any())  # k + 1 reaches a slot that holds a transition
+    buf.snapshot()
+    counter = 1000 + step
+    before = buf.sample(64, counter=counter, snapshot=True)
+    if not wrapped:
+      plain = buf.sample(64, counter=counter)
+      for k in before:
+        assert torch.equal(before[k], plain[k]), k
+    k_next = (buf.head % c).cpu().numpy()  # (P, E): where the next add writes (k and k + 1)
+    idx = before["index"].cpu().numpy()
+    world, offset = idx // c, idx % c
+    k_of = np.take_along_axis(k_next, world, axis=1)
+    assert not np.any(offset == k_of) and not np.any(offset == (k_of + 1) % c)
+    buf.add(*[a.to(device) for a in worlds.step()])  # the next add, then the same draw
+    after = buf.sample(64, counter=counter, snapshot=True)
+    for k in before:
+      assert torch.equal(before[k], after[k]), k
+    _check_batch(before, npop, nenv)
+  assert wrapped

@@ -137,7 +137,7 @@ def test_failed_compile_falls_back_to_eager(monkeypatch, caplog):
   seeds = [3, 4]
   eager = sac.Population([(config.parse("none+none+none", SMALL), seeds)], OD, A)
   fallback = sac.Population([(config.parse("none+none+none", SMALL), seeds)], OD, A, compile=True)
-  with caplog.at_level("WARNING", logger="bitterwarp.trainer.sac"):
+  with caplog.at_level("WARNING", logger="bitterwarp.trainer.graphs"):
     for step in range(2):
       batch = _stack(seeds, step)
       s_e = eager.update([batch])[0]

@@ -249,3 +249,86 @@ def test_bench_corun_rows(tmp_path, capsys):
     ("b", ("none+ln+res", "cdq+ln+res")),
   ]
   assert bench_corun.populations(args) == [("a", args.configs), ("b", args.configs)]
+
+
+def test_bench_loop_measures_every_part(tmp_path, capsys):
+  """One variant on the CPU at tiny sizes: every part timed and counted, the floor measured, the
+  settings it ran with recorded; the table rows printed."""
+  from bitterwarp.tools import bench_loop
+
+  out = tmp_path / "loop.json"
+  argv = [
+    "--device",
+    "cpu",
+    "--task",
+    TASK,
+    "--seeds",
+    "0",
+    "1",
+    "--hidden",
+    "32",
+    "32",
+    "--batch-size",
+    "64",
+  ]
+  argv += ["--iters", "3", "--repeats", "1", "--random-iters", "2", "--variants", "serial", "overlap"]
+  argv += ["--no-evaluate", "--out", str(out)]
+  assert bench_loop.main(argv) == 0
+  res = json.loads(out.read_text())
+  assert res["floor_ms"] > 0
+  serial, overlap = res["rows"]
+  assert serial["settings"] == {**serial["settings"], "P": 2, "hidden": [32, 32], "concurrent": False}
+  assert overlap["settings"]["overlap_updates"] and overlap["settings"]["concurrent"]
+  for r in res["rows"]:
+    assert r["iteration_ms"] > 0 and all(r["parts_ms"][k] > 0 for k in bench_loop.PARTS)
+    assert r["agent_updates_per_s"] == pytest.approx(2 * r["agent_env_steps_per_s"])
+    # op counts: the world step (Warp launches) and an update (2 of them per iteration) dominate
+    k = r["kernels"]
+    assert k["world_step"] > 100 and k["updates"] > 4 * k["act"] > 0 and k["val_step"] > k["world_step"]
+  assert capsys.readouterr().out.count("| overlap |") == 3
+
+
+@pytest.mark.parametrize(
+  "argv,message",
+  [
+    (["--task", "hopper-hopp"], "unknown task 'hopper-hopp'; valid tasks:"),
+    (["--configs", "none+ln+dropout"], "dropout"),
+    (["--rr", "0"], "--rr must be >= 1"),
+    (["--variants", "fast"], "unknown variant word 'fast'"),
+    (["--device", "cuda"], "no CUDA device"),
+  ],
+)
+def test_bench_loop_bad_input_is_one_line(argv, message, capsys):
+  if "cuda" in argv and torch.cuda.is_available():
+    pytest.skip("this machine has CUDA")
+  from bitterwarp.tools import bench_loop
+
+  dev = [] if "--device" in argv else ["--device", "cpu"]
+  assert bench_loop.main([*dev, *argv]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and err[0].startswith("bench_loop: error:") and message in err[0], err
+
+
+def test_bench_baseline_processes_run_and_report(tmp_path, capsys):
+  """Two plain single-agent SAC processes on dm_control (CPU, tiny), started together."""
+  from bitterwarp.tools import bench_baseline
+
+  out = tmp_path / "baseline.json"
+  argv = ["--device", "cpu", "--procs", "2", "--hidden", "32", "--batch", "32", "--random-steps", "40"]
+  argv += [
+    "--warmup",
+    "2",
+    "--steps",
+    "10",
+    "--mode",
+    "graph",
+    "--task",
+    "cartpole-swingup",
+    "--out",
+    str(out),
+  ]
+  assert bench_baseline.main(argv) == 0
+  rows = json.loads(out.read_text())["rows"]
+  assert [r["seed"] for r in rows] == [0, 1]
+  assert all(r["env_steps_per_s"] > 0 and r["finite"] for r in rows)
+  assert "2 process(es) of cartpole-swingup" in capsys.readouterr().out

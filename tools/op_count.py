@@ -22,6 +22,7 @@ more than one kernel (cuBLAS, reductions) and fused optimizer ops launch one per
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import tempfile
 
@@ -94,11 +95,22 @@ def count_warp(fn) -> int:
   return len(timer.records)
 
 
-def _step_uncaptured(world, actions) -> None:
+def step_uncaptured(world, actions) -> None:
   """One world step with every launch from Python: what the step's captured graph replays."""
   world.torch.actions.copy_(actions)
   with wp.ScopedDevice(world.device):
     world._step_body()
+
+
+@contextlib.contextmanager
+def hashes_as_one():
+  """Counts the counter-based hashes as one op each, as on CUDA (one fused kernel each)."""
+  saved = prng.draw_bits, replay.hash_u32
+  prng.draw_bits, replay.hash_u32 = _one_kernel(prng.draw_bits), _one_kernel(replay.hash_u32)
+  try:
+    yield
+  finally:
+    prng.draw_bits, replay.hash_u32 = saved
 
 
 def iteration_counts(task: str, configs, seeds, out_dir: str) -> dict[str, int]:
@@ -120,19 +132,15 @@ def iteration_counts(task: str, configs, seeds, out_dir: str) -> dict[str, int]:
   t = Trainer(cfg, resume=False)
   for _ in range(45):  # past the random phase and the graphs' warm-up calls
     t._iteration()
-  saved = prng.draw_bits, replay.hash_u32
-  prng.draw_bits, replay.hash_u32 = _one_kernel(prng.draw_bits), _one_kernel(replay.hash_u32)
-  try:
-    g = t._g
+  g = t._g
+  with hashes_as_one():
     out = {
       "groups": len(t.groups),
       "act": count_torch(g["act_train_policy"]),
-      "world_step": count_warp(lambda: _step_uncaptured(t.world, t._train.act)),
-      "store": count_torch(g["store_train_policy"]),
+      "world_step": count_warp(lambda: step_uncaptured(t.world, t._train.act)),
+      "store": count_torch(g["store_train"]) + count_torch(g["observe_returns"]),
       "update": count_torch(t._update_once),
     }
-  finally:
-    prng.draw_bits, replay.hash_u32 = saved
   rr = cfg.replay_ratio * cfg.worlds_per_agent
   out["iteration"] = out["act"] + out["world_step"] + out["store"] + rr * out["update"]
   return out

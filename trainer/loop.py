@@ -89,7 +89,7 @@ _CHECKPOINT_FORMAT = 1
 # Fields that may differ between a checkpoint and the run resuming it.
 _RESUME_FREE = (
   "cuda_graphs",
-  "concurrent_groups",
+  "concurrent",
   "out_dir",
   "name",
   "log_interval",
@@ -195,11 +195,26 @@ class TrainConfig:
   run can pass total_steps / 1M to see as many resets as a 1M-step run (a labelled departure)."""
   cuda_graphs: bool = True
   """On CUDA, replay the iteration's parts (acting, storing, each update) as CUDA graphs."""
-  concurrent_groups: bool = True
-  """On CUDA, run each config group's update and acting on its own stream (they overlap)."""
+  concurrent: bool = True
+  """On CUDA, run the iteration's independent parts on CUDA streams of their own, so that their
+  kernels overlap: each config group's update and acting, and the validation worlds' act, step
+  and store beside the training step and the updates. Results are the same either way."""
+  overlap_updates: bool = False
+  """A labelled departure from the study's order: iteration t's updates sample the replay as it
+  was before t's transition is stored, so they run beside t's world step (with `concurrent`,
+  on a stream of their own). The newest transition enters the samples one iteration later, and
+  TOP's bandit sees t's episode returns after t's updates."""
   compile_update: bool = False
-  """Run each group's update through `torch.compile` (`sac.compiled_update`): far fewer kernel
-  launches on CUDA, results equal to eager up to float rounding (not bit for bit)."""
+  """Run the iteration's torch parts through `torch.compile`: each group's update
+  (`sac.compiled_update`), its acting, and the stores. Far fewer kernel launches on CUDA; results
+  equal eager's up to float rounding (not bit for bit). A part whose compile fails runs eagerly
+  and is listed in the run summary's `fallbacks`."""
+  tf32_matmuls: bool = False
+  """A labelled departure: on CUDA, float32 matrix products run on TF32 tensor cores
+  (`torch.backends.cuda.matmul.allow_tf32`, set for the whole process). JAX's default precision on
+  these GPUs, and so likely what the study's JAX code ran; here the study's strict float32 is the
+  default. Several times the matmul rate of a large population, at about 1e-3 relative error per
+  product."""
   stack_configs: bool = True
   """Stack configs of one `config.stack_key` into one learner group (same results per agent, far
   fewer kernel launches); False: one group per config."""
@@ -273,6 +288,10 @@ class TrainConfig:
       out.append(f"schedule_scale={self.schedule_scale} (study: 1; reset and ReDo intervals scaled)")
     if self.replay_ratio not in (2, 16):
       out.append(f"replay_ratio={self.replay_ratio} (study: 2 or 16)")
+    if self.overlap_updates:
+      out.append("overlap_updates (study: each update samples after the step's transition is stored)")
+    if self.tf32_matmuls:
+      out.append("tf32_matmuls (here: strict float32 matrix products)")
     return out
 
   def sac_config(self) -> config.SACConfig:
@@ -282,6 +301,11 @@ class TrainConfig:
       random_steps=self.random_steps,
       replay_ratio=self.replay_ratio,
     )
+
+
+_CONFIG_DEFAULTS = {
+  f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING
+}
 
 
 def _as_tuple(x):
@@ -358,6 +382,8 @@ class Trainer:
   def __init__(self, cfg: TrainConfig, resume: bool = True):
     self.cfg = cfg
     self.device = resolve_device(cfg.device)
+    if torch.device(self.device).type == "cuda":
+      torch.backends.cuda.matmul.allow_tf32 = cfg.tf32_matmuls
     self.out_dir = cfg.run_dir
     self.task = tasks.make(cfg.task)
     spec = self.task.spec
@@ -441,9 +467,17 @@ class Trainer:
     # The iteration's static buffers: the env-step counter the behaviour noise is keyed by, and
     # per world set the actions, the observations they were taken in, and the live mask.
     self._iter_t = torch.zeros((), dtype=torch.int64, device=dev)
+    # The last store's per-agent mean return of the episodes that ended, and whether any did [P].
+    self._mean_ret = torch.zeros(P, device=dev)
+    self._ended = torch.zeros(P, dtype=torch.bool, device=dev)
     self._train = _Side(self.world, self.replay, self.ep_ret, E, 0, self._live)
     self._val = _Side(self.val_world, self.val_replay, self.val_ep_ret, 1, _VAL_COUNTER, self._live)
-    self._streams = graphs.group_streams(dev, len(self.groups)) if cfg.concurrent_groups else None
+    self._streams = graphs.group_streams(dev, len(self.groups)) if cfg.concurrent else None
+    self._side = graphs.Streams(dev, ("val", "update"), enabled=cfg.concurrent)
+    self._compiled_parts: list[graphs.Compiled] = []
+    self._acts = [
+      self._compiled(ln.act, f"group {g}'s acting") for g, ln in enumerate(self.population.learners)
+    ]
     self._g = self._build_graphs()
     self.stream = None  # `use_own_stream`: set when running beside other trainers
     self.ckpt = checkpoint.CheckpointManager(self.out_dir / "checkpoints", keep=cfg.keep_checkpoints)
@@ -481,8 +515,8 @@ class Trainer:
     """Behaviour actions [P, W, A] for obs [P, W, O]; counter: an int or a 0-d device tensor."""
     pop = self.population
     fns = [
-      functools.partial(ln.act, st, obs[sl], counter)
-      for ln, st, sl in zip(pop.learners, pop.states, self.groups, strict=True)
+      functools.partial(act, st, obs[sl], counter)
+      for act, st, sl in zip(self._acts, pop.states, self.groups, strict=True)
     ]
     return torch.cat(graphs.fork(fns, self._streams))
 
@@ -508,23 +542,29 @@ class Trainer:
     side.ep_ret.masked_fill_(done, 0.0)
     return finished
 
-  def _store_train(self, random_phase: bool) -> None:
-    """`_store` of the training worlds, then the per-agent episode bookkeeping and TOP's bandit."""
+  def _store_val(self) -> None:
+    self._store(self._val)
+
+  def _store_train(self) -> None:
+    """`_store` of the training worlds, then the per-agent episode bookkeeping."""
     P, E = self.P, self.E
     finished = self._store(self._train)
     n_done = self.world.torch.done.view(P, E).sum(dim=1)
     ended = n_done > 0
-    mean_ret = finished.view(P, E).sum(dim=1) / n_done.clamp(min=1)
-    self.last_train_return.copy_(torch.where(ended, mean_ret, self.last_train_return))
+    self._mean_ret.copy_(finished.view(P, E).sum(dim=1) / n_done.clamp(min=1))
+    self._ended.copy_(ended)
+    self.last_train_return.copy_(torch.where(ended, self._mean_ret, self.last_train_return))
     self.train_episodes.add_(n_done)
-    if not random_phase:
-      pop = self.population
-      for ln, st, sl in zip(pop.learners, pop.states, self.groups, strict=True):
-        ln.observe_returns(st, mean_ret[sl], ended[sl])
+
+  def _observe_returns(self) -> None:
+    """TOP's bandit: each agent's mean return over its worlds whose episode ended at the last store."""
+    pop = self.population
+    for ln, st, sl in zip(pop.learners, pop.states, self.groups, strict=True):
+      ln.observe_returns(st, self._mean_ret[sl], self._ended[sl])
 
   def _update_once(self) -> list[dict[str, torch.Tensor]]:
     """One replay sample and one update of every group; adds the stats into the running sums."""
-    batch = self.replay.sample(self.cfg.batch_size)
+    batch = self.replay.sample(self.cfg.batch_size, snapshot=self.cfg.overlap_updates)
     batches = [{k: batch[k][sl] for k in _BATCH_KEYS} for sl in self.groups]
     stats = self.population.update(batches, self._streams)
     for g, st in enumerate(stats):
@@ -536,20 +576,44 @@ class Trainer:
     return batches
 
   def _iteration(self) -> None:
-    """One iteration (see the module docstring); on CUDA each hot part replays a CUDA graph."""
+    """One iteration (see the module docstring); on CUDA each hot part replays a CUDA graph.
+
+    With `concurrent`, the validation worlds' act, step and store run on a stream of their own
+    beside the training step and the updates (the updates wait only for the validation act, which
+    reads the actor they change), and with `overlap_updates` the updates run on another stream
+    beside the training step. Each iteration joins its branches before it ends, so whatever runs
+    between iterations (evaluation, checkpoints, health checks) sees all of its work.
+    """
     cfg, E, i = self.cfg, self.E, self.iteration
     random_phase = i * E < cfg.random_steps
     phase = "random" if random_phase else "policy"
-    g = self._g
+    n_updates = 0 if random_phase else E * cfg.replay_ratio
+    overlap = cfg.overlap_updates and n_updates > 0
+    g, side = self._g, self._side
     g[f"act_train_{phase}"]()
-    self.world.step(self._train.act)
-    g[f"store_train_{phase}"]()
+    branches, val_acted = [], None
     if i % cfg.val_every == 0:
-      g[f"act_val_{phase}"]()
-      self.val_world.step(self._val.act)
-      g["store_val"]()
-    if not random_phase:
-      self._updates(E * cfg.replay_ratio)
+      with side.on("val"):
+        g[f"act_val_{phase}"]()
+        val_acted = side.event("val")
+        self.val_world.step(self._val.act)
+        g["store_val"]()
+      branches.append("val")
+    if overlap:
+      g["snapshot"]()
+      with side.on("update"):
+        side.wait(val_acted)
+        self._updates(n_updates)
+      branches.append("update")
+    self.world.step(self._train.act)
+    g["store_train"]()
+    if n_updates and not overlap:
+      g["observe_returns"]()
+      side.wait(val_acted)
+      self._updates(n_updates)
+    side.join(branches)
+    if overlap:
+      g["observe_returns"]()
     self._iter_t.add_(1)
     self.iteration += 1
 
@@ -574,6 +638,14 @@ class Trainer:
       self._held_schedules = None
       self.population.after_update(n_updates, batches)
 
+  def _compiled(self, fn, name: str):
+    """fn through `graphs.Compiled` with `compile_update` (kept for `fallbacks`), else fn."""
+    if not self.cfg.compile_update:
+      return fn
+    c = graphs.Compiled(fn, name)
+    self._compiled_parts.append(c)
+    return c
+
   def _build_graphs(self) -> dict[str, graphs.Graphed]:
     """The iteration's parts, each a `graphs.Graphed` (CUDA graphs on CUDA, plain calls on CPU)."""
     dev, on = self.device, self.cfg.cuda_graphs
@@ -583,11 +655,16 @@ class Trainer:
       for name, side in (("train", self._train), ("val", self._val)):
         fn = functools.partial(self._act, side, rnd)
         g[f"act_{name}_{phase}"] = graphs.Graphed(fn, dev, enabled=on and not rnd, name=f"act_{name}")
-      fn = functools.partial(self._store_train, rnd)
-      g[f"store_train_{phase}"] = graphs.Graphed(fn, dev, enabled=on, name=f"store_train_{phase}")
-    store_val = functools.partial(self._store, self._val)
-    g["store_val"] = graphs.Graphed(store_val, dev, enabled=on, name="store_val")
-    g["update"] = graphs.Graphed(self._update_once, dev, enabled=on, name="update")
+    compiled = self._compiled
+    parts = {
+      "store_train": compiled(self._store_train, "the training store"),
+      "store_val": compiled(self._store_val, "the validation store"),
+      "observe_returns": self._observe_returns,
+      "snapshot": self.replay.snapshot,
+      "update": self._update_once,
+    }
+    for name, fn in parts.items():
+      g[name] = graphs.Graphed(fn, dev, enabled=on, name=name)
     return g
 
   # -- health --------------------------------------------------------------------------------
@@ -730,9 +807,10 @@ class Trainer:
         f"checkpoint format {sd.get('format')!r}, expected {_CHECKPOINT_FORMAT}"
       )
     mine = dataclasses.asdict(self.cfg)
-    diff = [k for k in mine if k not in _RESUME_FREE and _norm(sd["config"].get(k)) != _norm(mine[k])]
+    saved = {**_CONFIG_DEFAULTS, **sd["config"]}  # a field newer than the checkpoint: its default
+    diff = [k for k in mine if k not in _RESUME_FREE and _norm(saved.get(k)) != _norm(mine[k])]
     if diff:
-      what = ", ".join(f"{k}={sd['config'].get(k)!r} (now {mine[k]!r})" for k in diff)
+      what = ", ".join(f"{k}={saved.get(k)!r} (now {mine[k]!r})" for k in diff)
       raise ValueError(f"checkpoint in {self.out_dir} is of another run: {what}")
     c = sd["counters"]
     self.iteration, self.n_updates, self.eval_index = c["iteration"], c["n_updates"], c["eval_index"]
@@ -837,9 +915,10 @@ class Trainer:
 
   def fallbacks(self) -> dict[str, str]:
     """The parts that run eagerly after all, by name, with the reason: a failed CUDA graph capture
-    (`graphs.Graphed`) or a failed `torch.compile` of a group's update (`sac.CompiledUpdate`)."""
+    (`graphs.Graphed`) or a failed `torch.compile` (`graphs.Compiled`)."""
     out = {f"graph:{k}": g.error for k, g in self._g.items() if g.error}
     out.update({f"compile:group{g}": e for g, e in self.population.compile_errors().items()})
+    out.update({f"compile:{c.name}": c.error for c in self._compiled_parts if c.error})
     return out
 
   # -- running several trainers together -------------------------------------------------------

@@ -27,6 +27,16 @@ Sampling. Agent p draws slots uniformly over its filled slots and keeps the firs
 non-transition slots, ~1/episode_len), it takes its latest transition. Random numbers come from a
 counter-based hash keyed by (agent seed, counter, draw index), so agent p's samples depend only on
 its own seed, counter and data, never on P.
+
+Sampling beside a write (`snapshot`, then `sample(..., snapshot=True)`). A sampler that runs on
+another CUDA stream while the next `add` writes must not read what that `add` changes. `snapshot`
+copies the write positions, fill counts and latest-transition slots; a snapshot sample reads those
+copies, and never picks the two slots per world that the next `add` writes (its write position k
+and k + 1, which hold older transitions once the ring has wrapped). Before the wrap those slots
+are never sampled anyway, so the draws equal a plain sample's taken at snapshot time; after it,
+a draw that lands on them counts as a miss. The one other slot such a sample may read while
+`add` writes it is the pending next observation at k, which `add` overwrites with the same
+values.
 """
 
 from __future__ import annotations
@@ -252,6 +262,10 @@ class Replay:
     self._world_base = torch.arange(e, dtype=torch.int64, device=dev) * sub  # (E,)
     self._agent_base = torch.arange(p, dtype=torch.int64, device=dev) * n  # (P,)
     self._zero_flags = torch.zeros(p * e, dtype=torch.uint8, device=dev)
+    # `snapshot` copies of head, fill and last_start, read by `sample(..., snapshot=True)`.
+    self._snap = {
+      k: torch.zeros((p, e), dtype=torch.int64, device=dev) for k in ("head", "fill", "last_start")
+    }
     self._adds = 0  # host-side count, only for the empty-buffer check
 
   def _check_fits(self, free_bytes: int | None, reserve_fraction: float) -> None:
@@ -341,13 +355,23 @@ class Replay:
   # -- sampling ------------------------------------------------------------------------------
 
   @torch.no_grad()
-  def sample(self, batch_size: int, counter: int | torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+  def snapshot(self) -> None:
+    """Copies the write positions, fill counts and latest transitions for snapshot samples."""
+    for k, t in self._snap.items():
+      t.copy_(getattr(self, k))
+
+  @torch.no_grad()
+  def sample(
+    self, batch_size: int, counter: int | torch.Tensor | None = None, snapshot: bool = False
+  ) -> dict[str, torch.Tensor]:
     """Samples `batch_size` transitions per agent, uniformly from that agent's buffer.
 
     Args:
       batch_size: B.
       counter: the draw counter keying the random numbers (an int or a 0-d int64 device tensor);
         None uses `self.counter` and increments it.
+      snapshot: sample the buffer as of the last `snapshot()`, leaving out the slots the next
+        `add` writes, so that this may run beside that `add` (module docstring).
 
     Returns:
       obs (P, B, obs_dim) float32, action (P, B, act_dim), reward (P, B), next_obs
@@ -360,16 +384,23 @@ class Replay:
     if counter is None:
       counter = self.counter.clone()
       self.counter.add_(1)
+    fill, last_start = (
+      (self._snap["fill"], self._snap["last_start"]) if snapshot else (self.fill, self.last_start)
+    )
     u = hash_u32(self.seeds, counter, batch_size * r)  # (P, B R)
-    cum = torch.cumsum(self.fill, dim=1)  # (P, E)
+    cum = torch.cumsum(fill, dim=1)  # (P, E)
     pos = uniform_below(u, cum[:, -1:])  # position among the agent's filled slots
     world = torch.searchsorted(cum, pos, right=True)  # (P, B R)
-    offset = pos - (torch.gather(cum, 1, world) - torch.gather(self.fill, 1, world))
+    offset = pos - (torch.gather(cum, 1, world) - torch.gather(fill, 1, world))
     slot = world * c + offset  # filled slots of a sub-ring are its first `fill`
-    start = ((torch.gather(self.flags, 1, slot) & _START) != 0).view(p, batch_size, r)
+    start = (torch.gather(self.flags, 1, slot) & _START) != 0
+    if snapshot:  # not the two slots per world that the next `add` writes
+      k = torch.gather(self._snap["head"], 1, world) % c
+      start &= (offset != k) & (offset != (k + 1) % c)
+    start = start.view(p, batch_size, r)
     first = torch.argmax(start.to(torch.int32), dim=2, keepdim=True)  # first start slot
     chosen = torch.gather(slot.view(p, batch_size, r), 2, first).squeeze(2)
-    fallback = torch.gather(self.last_start, 1, world.view(p, batch_size, r)[:, :, -1])
+    fallback = torch.gather(last_start, 1, world.view(p, batch_size, r)[:, :, -1])
     index = torch.where(start.any(dim=2), chosen, fallback)  # (P, B)
     nxt = (index // c) * c + (index % c + 1) % c
     flat = self._agent_base[:, None] + index

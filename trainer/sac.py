@@ -391,56 +391,16 @@ def _differ(parts) -> str:
   return ", ".join(name for i, (name, _) in enumerate(keys[0]) if len({k[i][1] for k in keys}) > 1)
 
 
-def compiled_update(learner: Learner) -> CompiledUpdate:
-  """`learner.update` through `torch.compile`: see `CompiledUpdate`."""
-  return CompiledUpdate(learner)
-
-
-class CompiledUpdate:
+def compiled_update(learner: Learner) -> graphs.Compiled:
   """`learner.update` through `torch.compile` (inductor, one graph with no breaks).
 
   The forward and backward passes, the optimizer steps and the random-number hashing of an update
   are traced as one graph (`torch.autograd.grad` included), and inductor fuses its elementwise
   chains. On CUDA that is far fewer kernel launches than eager's several hundred. Results equal
   eager's to float rounding, not bit for bit. The first call compiles: about a minute on a CPU.
-
-  If that first compile fails (session 6: inductor's Triton codegen on an H100 rejected what the
-  CPU had compiled), it warns once, keeps the reason in `error` and runs eagerly from then on, as a
-  failed CUDA graph capture does (`graphs.Graphed`). Compilation runs before any kernel, so the
-  state is untouched. Errors after a successful compile are raised as they are.
+  A compile that fails falls back to the eager update, once and with a warning (`graphs.Compiled`).
   """
-
-  def __init__(self, learner: Learner):
-    self._eager = learner.update
-    self._fn = torch.compile(learner.update, fullgraph=True, dynamic=False)
-    self._first = True
-    self.error = ""
-
-  @property
-  def compiled(self) -> bool:
-    """False once the compile failed and the update fell back to eager."""
-    return not self.error
-
-  def __call__(self, state: SACState, batch: dict[str, torch.Tensor]):
-    if not self._first:
-      return self._run(state, batch)
-    try:
-      out = self._run(state, batch)
-    except torch._dynamo.exc.TorchDynamoException as e:
-      cause = getattr(e, "inner_exception", None) or e  # a backend's own error, e.g. Triton's
-      lines = str(cause).strip().splitlines()
-      self.error = f"{type(e).__name__} ({type(cause).__name__}: {lines[0] if lines else ''})"
-      log.warning("torch.compile of the update failed, running it eagerly: %s", self.error)
-      self._fn = self._eager
-      out = self._eager(state, batch)
-    self._first = False
-    return out
-
-  def _run(self, state, batch):
-    if self._fn is self._eager:
-      return self._eager(state, batch)
-    with torch._dynamo.config.patch(trace_autograd_ops=True):
-      return self._fn(state, batch)
+  return graphs.Compiled(learner.update, "the update", autograd=True)
 
 
 class Population:
@@ -468,7 +428,7 @@ class Population:
     self._update = [compiled_update(ln) if compile else ln.update for ln in self.learners]
 
   def compile_errors(self) -> dict[int, str]:
-    """Per group whose `torch.compile` failed (it runs eagerly), the reason (`CompiledUpdate.error`)."""
+    """Per group whose `torch.compile` failed (it runs eagerly), the reason (`graphs.Compiled.error`)."""
     return {g: up.error for g, up in enumerate(self._update) if getattr(up, "error", "")}
 
   def update(self, batches: Sequence[dict[str, torch.Tensor]], streams=None) -> list[dict[str, torch.Tensor]]:
