@@ -334,6 +334,7 @@ class World:
     steps: control steps into the current episode                                     (N,)
     episode: index of the current episode of each world                               (N,)
     rng_key: the key of each world's random streams (kernels.rng.world_rng)          (N,)
+    rng_seed: the seed of each world's random streams                                 (N,)
     actions: the action buffer the captured step reads                                (N, act_dim)
     success: the task's success flag after the step (MetaWorld; 0 for DMC tasks)      (N,)
   """
@@ -350,6 +351,7 @@ class World:
     capture: bool = True,
     episode_len: int | None = None,
     rng_keys=None,
+    seeds=None,
   ):
     """Builds the worlds and resets them all.
 
@@ -369,6 +371,9 @@ class World:
       rng_keys: per-world keys of the random streams (N ints); default: the world indices. A
         caller that lays out many agents gives each world a key derived from its agent's seed,
         so an agent's episodes don't depend on where it sits in the population.
+      seeds: per-world seeds of the random streams (N ints); default: `seed` for every world.
+        Worlds of two seeds in one `World` (training and validation worlds, say) draw exactly
+        what they would in two, and step in one pass.
     """
     if nworld < 1:
       raise ValueError(f"nworld must be >= 1, got {nworld}")
@@ -408,6 +413,10 @@ class World:
       if keys.shape != (n,):
         raise ValueError(f"rng_keys must have {n} entries, got shape {keys.shape}")
       self.rng_key = wp.array(keys.astype(np.int64).astype(np.int32), dtype=int)
+      seeds = np.full(n, self.seed) if seeds is None else np.asarray(seeds)
+      if seeds.shape != (n,):
+        raise ValueError(f"seeds must have {n} entries, got shape {seeds.shape}")
+      self.rng_seed = wp.array(seeds.astype(np.int64).astype(np.int32), dtype=int)
       self.actions = wp.zeros((n, int(self.spec.act_dim)), dtype=float)
       self.success = wp.zeros(n, dtype=float)
       self.sticky_overflow = wp.zeros(n, dtype=int)
@@ -459,18 +468,45 @@ class World:
       actions: (N, nu) actions; copied into `self.actions` unless it is that buffer's view.
         None steps with whatever `self.actions` holds.
     """
-    if actions is not None:
-      view = self.torch.actions
-      if actions.data_ptr() != view.data_ptr():
-        view.copy_(actions)
+    self._set_actions(actions)
     with wp.ScopedDevice(self.device):
       if self._graph is not None:
         wp.capture_launch(self._graph)
       else:
         self._step_body()
+    self.after_step()
+
+  def step_into_capture(self, actions: torch.Tensor | None = None) -> None:
+    """A step's work without its host bookkeeping, for a CUDA graph that the caller captures.
+
+    On a CUDA stream being captured (say by `torch.cuda.graph`, Warp's current stream its twin),
+    the step's kernels join that capture, registered with Warp as external so that mujoco_warp's
+    solver loops and scratch arrays are captured too. Elsewhere the kernels simply run. Either
+    way the caller calls `after_step()` once per step the work stands for (each graph replay).
+    """
+    self._set_actions(actions)
+    with wp.ScopedDevice(self.device):
+      stream = wp.get_stream(self.device) if self.device.is_cuda else None
+      if stream is None or not stream.is_capturing:
+        self._step_body()
+        return
+      wp.capture_begin(stream=stream, force_module_load=False, external=True)
+      try:
+        self._step_body()
+      finally:
+        wp.capture_end(stream=stream)
+
+  def after_step(self) -> None:
+    """The host's part of a step: counts it, and at every `sync_every`-th step calls `sync()`."""
     self._steps_since_sync += 1
     if self._steps_since_sync >= self.sync_every:
       self.sync()
+
+  def _set_actions(self, actions: torch.Tensor | None) -> None:
+    if actions is not None:
+      view = self.torch.actions
+      if actions.data_ptr() != view.data_ptr():
+        view.copy_(actions)
 
   def _physics(self) -> None:
     m, d = self.m, self.d
@@ -611,6 +647,7 @@ class World:
     """Starts episode 0 in every world (same seed, same episodes)."""
     if seed is not None:
       self.seed = int(seed)
+      self.rng_seed.fill_(self.seed)
     with wp.ScopedDevice(self.device):
       self.episode.fill_(-1)  # _load_initial increments to 0
       self.pool_stale.zero_()
@@ -662,17 +699,19 @@ class World:
       f"task's defaults in bitterwarp.tasks."
     )
 
-  def random_actions(self) -> torch.Tensor:
-    """Fills `actions` with uniform random actions keyed by (seed, world, episode, step)."""
+  def random_actions(self, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Uniform random actions keyed by (seed, world, episode, step), into `actions` (or `out`,
+    an (N, act_dim) float32 tensor on the world's device); returns the tensor written."""
+    target = self.actions if out is None else wp.from_torch(out)
     lo_hi = self.action_range
     wp.launch(
       rng.uniform_actions,
       dim=(self.nworld, self.actions.shape[1]),
-      inputs=[self.seed, self.episode, self.rng_key, self.steps, lo_hi],
-      outputs=[self.actions],
+      inputs=[self.rng_seed, self.episode, self.rng_key, self.steps, lo_hi],
+      outputs=[target],
       device=self.device,
     )
-    return self.torch.actions
+    return self.torch.actions if out is None else out
 
   # -- state save / restore ------------------------------------------------------------------
 
@@ -767,14 +806,60 @@ class World:
       "extra": {k: np.array(a.numpy(), copy=True) for k, a in self._resume_arrays().items()},
       "steps_since_sync": int(self._steps_since_sync),
       "seed": int(self.seed),
+      "seeds": self.rng_seed.numpy().copy(),
       "nworld": int(self.nworld),
     }
+
+  @staticmethod
+  def concat_state_dicts(sds: list[dict]) -> dict:
+    """`state_dict`s of worlds of one task, end to end: the state of one World of all their worlds
+    (each with its own seed), which `load_state_dict` takes. Their sync phases must agree."""
+    phases = {sd["steps_since_sync"] for sd in sds}
+    if len(phases) != 1:
+      raise ValueError(f"worlds at different sync phases {sorted(phases)} cannot be joined")
+
+    def cat(key):
+      return {k: np.concatenate([sd[key][k] for sd in sds]) for k in sds[0][key]}
+
+    extra = cat("extra")
+    extra["counters"] = sum(sd["extra"]["counters"] for sd in sds)  # per World, not per world
+    seeds = [np.asarray(sd.get("seeds", np.full(sd["nworld"], sd["seed"]))) for sd in sds]
+    return {
+      "arrays": cat("arrays"),
+      "extra": extra,
+      "steps_since_sync": phases.pop(),
+      "seed": sds[0]["seed"],
+      "seeds": np.concatenate(seeds),
+      "nworld": sum(sd["nworld"] for sd in sds),
+    }
+
+  @staticmethod
+  def split_state_dict(sd: dict, n: int) -> list[dict]:
+    """A `state_dict` cut into its first n worlds and the rest (`concat_state_dicts` undone; the
+    per-World counters stay with the first part)."""
+
+    def part(lo, hi):
+      extra = {k: v[lo:hi] for k, v in sd["extra"].items() if k != "counters"}
+      extra["counters"] = sd["extra"]["counters"] if lo == 0 else np.zeros_like(sd["extra"]["counters"])
+      seeds = np.asarray(sd.get("seeds", np.full(sd["nworld"], sd["seed"])))[lo:hi]
+      return {
+        "arrays": {k: v[lo:hi] for k, v in sd["arrays"].items()},
+        "extra": extra,
+        "steps_since_sync": sd["steps_since_sync"],
+        "seed": int(seeds[0]),
+        "seeds": seeds,
+        "nworld": hi - lo,
+      }
+
+    return [part(0, n), part(n, sd["nworld"])]
 
   def load_state_dict(self, sd: dict) -> None:
     """Restores `state_dict` output into a world of the same task and size."""
     if sd["nworld"] != self.nworld:
       raise ValueError(f"checkpoint has {sd['nworld']} worlds, this world {self.nworld}")
     self.seed = int(sd["seed"])
+    # (a checkpoint from before per-world seeds: every world had the one seed)
+    self.rng_seed.assign(np.asarray(sd.get("seeds", np.full(self.nworld, self.seed)), dtype=np.int32))
     live = self.save().arrays
     with wp.ScopedDevice(self.device):
       # (empty arrays, e.g. mocap of a model without mocap bodies, are skipped by `restore`)

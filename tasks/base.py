@@ -103,7 +103,8 @@ class Task:
   def sample_initial(self, world, slots: wp.array, offset: int) -> None:
     """Writes new initial states into `world.pool_*[w]` for every w with slots[w].
 
-    Draw with `kernels.rng.world_rng(world.seed, world.rng_key[w], world.episode[w] + offset, ...)`.
+    Draw with `kernels.rng.world_rng(world.rng_seed[w], world.rng_key[w], world.episode[w] + offset,
+    ...)`.
     """
     raise NotImplementedError
 

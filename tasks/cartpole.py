@@ -65,7 +65,7 @@ def _reward(
 def _initial(
   # Data in:
   swing_up: bool,
-  seed: int,
+  seed_in: wp.array[int],
   offset: int,
   slots_in: wp.array[bool],
   episode_in: wp.array[int],
@@ -77,7 +77,7 @@ def _initial(
   worldid = wp.tid()
   if not slots_in[worldid]:
     return
-  state = world_rng(seed, key_in[worldid], episode_in[worldid] + offset, 0)
+  state = world_rng(seed_in[worldid], key_in[worldid], episode_in[worldid] + offset, 0)
   if swing_up:
     qpos_out[worldid, 0] = 0.01 * wp.randn(state)
     qpos_out[worldid, 1] = wp.pi + 0.01 * wp.randn(state)
@@ -118,7 +118,7 @@ class Cartpole(DMCTask):
     wp.launch(
       _initial,
       dim=world.nworld,
-      inputs=[self.swing_up, world.seed, offset, slots, world.episode, world.rng_key],
+      inputs=[self.swing_up, world.rng_seed, offset, slots, world.episode, world.rng_key],
       outputs=[world.pool_qpos, world.pool_qvel],
       device=world.device,
     )

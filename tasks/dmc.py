@@ -158,7 +158,7 @@ def _randomized_joints_initial(
   jnt_qposadr: wp.array[int],
   qpos0: wp.array[float],
   # Data in:
-  seed: int,
+  seed_in: wp.array[int],
   offset: int,
   slots_in: wp.array[bool],
   episode_in: wp.array[int],
@@ -177,7 +177,7 @@ def _randomized_joints_initial(
     qvel_out[worldid, i] = 0.0
   for i in range(act_out.shape[1]):
     act_out[worldid, i] = 0.0
-  state = world_rng(seed, key_in[worldid], episode_in[worldid] + offset, 0)
+  state = world_rng(seed_in[worldid], key_in[worldid], episode_in[worldid] + offset, 0)
   randomize_joints(jnt_type, jnt_limited, jnt_range, jnt_qposadr, worldid, state, qpos_out)
 
 
@@ -192,7 +192,7 @@ def sample_randomized_joints(world, table: JointTable, slots: wp.array, offset: 
       table.jnt_range,
       table.jnt_qposadr,
       table.qpos0,
-      world.seed,
+      world.rng_seed,
       offset,
       slots,
       world.episode,

@@ -182,7 +182,7 @@ def _initial(
   ctrlrange: wp.array2d[float],
   root_qposadr: int,
   # Data in:
-  seed: int,
+  seed_in: wp.array[int],
   offset: int,
   slots_in: wp.array[bool],
   episode_in: wp.array[int],
@@ -199,7 +199,7 @@ def _initial(
     qpos_out[worldid, i] = qpos0[i]
   for i in range(qvel_out.shape[1]):
     qvel_out[worldid, i] = 0.0
-  state = world_rng(seed, key_in[worldid], episode_in[worldid] + offset, 0)
+  state = world_rng(seed_in[worldid], key_in[worldid], episode_in[worldid] + offset, 0)
   azimuth = 2.0 * wp.pi * wp.randf(state)
   qpos_out[worldid, root_qposadr + 3] = wp.cos(0.5 * azimuth)
   qpos_out[worldid, root_qposadr + 4] = 0.0
@@ -322,7 +322,7 @@ class Dog(DMCTask):
         k.qpos0,
         k.ctrlrange,
         self.root_qposadr,
-        world.seed,
+        world.rng_seed,
         offset,
         slots,
         world.episode,

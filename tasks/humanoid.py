@@ -148,7 +148,7 @@ def _propose(
   jnt_qposadr: wp.array[int],
   qpos0: wp.array[float],
   # Data in:
-  seed: int,
+  seed_in: wp.array[int],
   offset: int,
   attempt: int,
   pending_in: wp.array[bool],
@@ -163,7 +163,7 @@ def _propose(
     return
   for i in range(qpos_out.shape[1]):
     qpos_out[worldid, i] = qpos0[i]
-  state = world_rng(seed, key_in[worldid], episode_in[worldid] + offset, attempt)
+  state = world_rng(seed_in[worldid], key_in[worldid], episode_in[worldid] + offset, attempt)
   randomize_joints(jnt_type, jnt_limited, jnt_range, jnt_qposadr, worldid, state, qpos_out)
 
 
@@ -274,7 +274,7 @@ class Humanoid(DMCTask):
     """dm_control's rejection sampler, batched over the slots to refill.
 
     Each pass proposes a new draw for every pending slot (attempt k of world w's episode uses
-    the RNG stream `world_rng(seed, w, episode[w] + offset, k)`), runs kinematics and collision
+    the RNG stream `world_rng(seed_w, key_w, episode[w] + offset, k)`), runs kinematics and collision
     on the scratch worlds, and accepts the slots with no contact. mujoco_warp's `nacon` counts
     exactly the contacts with dist < margin + gap, as C's `ncon` (humanoid: margin = gap = 0).
     A pass costs one host read; about log(n) / log(4) passes empty n slots.
@@ -304,7 +304,7 @@ class Humanoid(DMCTask):
           t.jnt_range,
           t.jnt_qposadr,
           t.qpos0,
-          world.seed,
+          world.rng_seed,
           offset,
           passes,
           k.pending,

@@ -28,8 +28,9 @@ metaworld's) and restored at every reset. The values metaworld reads right after
 and the object height from `get_body_com`) are those of the last physics step's kinematics,
 one step behind the settled qpos; `settle_hand` keeps them the same way.
 
-Seeding. World w's e-th episode draws its random vector from `world_rng(seed, w, e, 0)`:
-uniform on the task's reset box, redrawn while the task's rejection test holds (at most 64
+Seeding. World w's e-th episode draws its random vector from `world_rng(seed_w, key_w, e, 0)`
+(the world's seed and RNG key, `World.rng_seed` and `World.rng_key`; by default the world's seed
+and its index): uniform on the task's reset box, redrawn while the task's rejection test holds (at most 64
 draws). The numbers differ from metaworld's `np_random` stream; the distribution is the same.
 metaworld's goal-observable constructors freeze the vector (`_freeze_rand_vec`); we do not, as is
 usual in MetaWorld RL studies: every episode has a new object and goal layout.
@@ -348,10 +349,11 @@ def _settled_initial(
   rand_high: wp.array[float],
   reject_dist: float,
   # Data in:
-  seed: int,
+  seed_in: wp.array[int],
   offset: int,
   slots_in: wp.array[bool],
   episode_in: wp.array[int],
+  key_in: wp.array[int],
   # Data out:
   qpos_out: wp.array2d[float],
   qvel_out: wp.array2d[float],
@@ -375,7 +377,7 @@ def _settled_initial(
   for i in range(mocap_pos_out.shape[1]):
     mocap_pos_out[worldid, i] = settled_mocap_pos[i]
     mocap_quat_out[worldid, i] = settled_mocap_quat[i]
-  state = world_rng(seed, worldid, episode_in[worldid] + offset, 0)
+  state = world_rng(seed_in[worldid], key_in[worldid], episode_in[worldid] + offset, 0)
   draw_rand_vec(rand_low, rand_high, reject_dist, state, worldid, rand_vec_out)
 
 
@@ -615,10 +617,11 @@ class MetaWorldTask(Task):
         c["rand_low"],
         c["rand_high"],
         float(self.REJECT_DIST),
-        world.seed,
+        world.rng_seed,
         offset,
         slots,
         world.episode,
+        world.rng_key,
       ],
       outputs=[p.qpos, p.qvel, p.act, p.qacc_warmstart, p.mocap_pos, p.mocap_quat, b.rand_vec],
       device=world.device,

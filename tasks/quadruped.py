@@ -165,7 +165,7 @@ def _draw_orientation(
   # Model:
   qpos0: wp.array[float],
   # Data in:
-  seed: int,
+  seed_in: wp.array[int],
   offset: int,
   slots_in: wp.array[bool],
   episode_in: wp.array[int],
@@ -189,7 +189,7 @@ def _draw_orientation(
     pool_qvel_out[worldid, i] = 0.0
   for i in range(pool_act_out.shape[1]):
     pool_act_out[worldid, i] = 0.0
-  state = world_rng(seed, key_in[worldid], episode_in[worldid] + offset, 0)
+  state = world_rng(seed_in[worldid], key_in[worldid], episode_in[worldid] + offset, 0)
   q = wp.normalize(wp.vec4(wp.randn(state), wp.randn(state), wp.randn(state), wp.randn(state)))
   pool_qpos_out[worldid, 0] = 0.0
   pool_qpos_out[worldid, 1] = 0.0
@@ -361,7 +361,7 @@ class Quadruped(DMCTask):
   def sample_initial(self, world, slots, offset):
     """dm_control's orientation draw and `_find_non_contacting_height`, batched over slots.
 
-    The orientation of world w's episode comes from `world_rng(seed, w, episode[w] + offset, 0)`.
+    The orientation of world w's episode comes from `world_rng(seed_w, key_w, episode[w] + offset, 0)`.
     Each pass places every pending slot's candidate at its current height on the scratch worlds
     (idle ones parked 5 m up), runs kinematics and collision only (mujoco_warp's `nacon` counts
     the contacts with dist < margin + gap, as C's `ncon`; quadruped: margin = gap = 0), accepts
@@ -379,7 +379,7 @@ class Quadruped(DMCTask):
     wp.launch(
       _draw_orientation,
       dim=world.nworld,
-      inputs=[k.qpos0, world.seed, offset, slots, world.episode, world.rng_key],
+      inputs=[k.qpos0, world.rng_seed, offset, slots, world.episode, world.rng_key],
       outputs=[world.pool_qpos, world.pool_qvel, world.pool_act, k.pending, k.level],
       device=world.device,
     )

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+from bitterwarp.kernels.world import World
+from bitterwarp.trainer import graphs
 from bitterwarp.trainer.loop import TrainConfig, Trainer
 
 torch.set_num_threads(1)
@@ -104,6 +106,61 @@ def test_pipelined_iteration_equals_the_replaced_order(tmp_path):
   _assert_equal(_state(new), _state(old))
 
 
+def test_whole_iteration_form_equals_the_parts(tmp_path):
+  """The form a whole-iteration CUDA graph captures (each part's function called directly, the
+  world's step without its bookkeeping, which `_account_direct` does after) equals the parts run
+  one by one, through schedules (run part by part) and world syncs (after each direct step)."""
+  parts, whole = Trainer(_cfg(tmp_path / "p")), Trainer(_cfg(tmp_path / "w"))
+  whole._whole = graphs.WholeIteration("cpu", enabled=True)  # on the CPU `run` calls the function
+  ran = []
+  run = whole._whole.run
+  whole._whole.run = lambda key, fn: ran.append(key) or run(key, fn)
+  for _ in range(60):  # 20-step episodes: a world sync every 20 iterations
+    parts._iteration()
+    parts._run_held_schedules()
+    whole._iteration()
+    whole._run_held_schedules()
+  assert 30 < len(ran) < 42, len(ran)  # 45 policy iterations, 3 warm, those with a reset due not
+  sp, sw = _state(parts), _state(whole)
+  sp["replay"].pop("adds"), sw["replay"].pop("adds")  # the host does not count a graph's adds
+  sp["val_replay"].pop("adds"), sw["val_replay"].pop("adds")
+  _assert_equal(sp, sw)
+
+
+def _joined_state(t: Trainer) -> dict:
+  """A trainer's state with its world states as one World's, whatever the validation layout."""
+  sd = _state(t)
+  worlds = [sd.pop("world"), sd.pop("val_world")]
+  sd["worlds"] = worlds[0] if worlds[1] is None else World.concat_state_dicts(worlds)
+  sd["rows"] = _untimed(sd["rows"])
+  return sd
+
+
+def test_shared_validation_rows_equal_a_world_of_their_own(tmp_path):
+  """With val_every 1 the validation worlds are rows of the training World: every number of the
+  run equals that of the run with a validation World of its own, and a checkpoint of either
+  layout resumes into the other, bit-exactly."""
+  kw = dict(val_every=1, total_steps=80, eval_interval=40)
+  shared = Trainer(_cfg(tmp_path / "s", **kw))
+  own = Trainer(_cfg(tmp_path / "o", shared_val_world=False, **kw))
+  assert shared.val_world is shared.world and own.val_world is not own.world
+  assert len(shared.run()["rows"]) == 2 * 4  # two evaluation points of four agents
+  own.run()
+  want = _joined_state(shared)
+  _assert_equal(_joined_state(own), want)
+  for first, then in ((False, True), (True, False)):
+    d = tmp_path / f"resume-{first}"
+    Trainer(_cfg(d, shared_val_world=first, **kw)).run(until=50)
+    resumed = Trainer(_cfg(d, shared_val_world=then, **kw))
+    assert resumed.resumed_from == 50 and (resumed.val_world is resumed.world) == then
+    resumed.run()
+    _assert_equal(_joined_state(resumed), want)
+
+
+def _untimed(rows):
+  return [{k: v for k, v in r.items() if k != "eval_seconds"} for r in rows]
+
+
 def _record_samples(t: Trainer) -> list:
   """Wraps the replay's sample: records (head before the iteration's store, sampled index)."""
   seen, sample = [], t.replay.sample
@@ -149,7 +206,7 @@ def test_overlap_updates_resume_bit_exact(tmp_path):
   c.run()
   sa, sc = _state(a), _state(c)
   for s in (sa, sc):
-    s["rows"] = [{k: v for k, v in r.items() if k != "eval_seconds"} for r in s["rows"]]
+    s["rows"] = _untimed(s["rows"])
   _assert_equal(sa, sc)
 
 

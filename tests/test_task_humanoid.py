@@ -123,7 +123,7 @@ def test_contact_count_matches_c(task):
     humanoid_mod._propose,
     dim=n,
     inputs=[t.jnt_type, t.jnt_limited, t.jnt_range, t.jnt_qposadr, t.qpos0]
-    + [world.seed, 7, 0, pending, world.episode, world.rng_key],
+    + [world.rng_seed, 7, 0, pending, world.episode, world.rng_key],
     outputs=[s.qpos],
     device=world.device,
   )

@@ -282,9 +282,10 @@ def test_bench_loop_measures_every_part(tmp_path, capsys):
   for r in res["rows"]:
     assert r["iteration_ms"] > 0 and all(r["parts_ms"][k] > 0 for k in bench_loop.PARTS)
     assert r["agent_updates_per_s"] == pytest.approx(2 * r["agent_env_steps_per_s"])
-    # op counts: the world step (Warp launches) and an update (2 of them per iteration) dominate
+    # op counts: the world step (Warp launches) and an update (2 of them per iteration) dominate;
+    # the validation worlds step with the training ones (val_every 1): their part is act and store
     k = r["kernels"]
-    assert k["world_step"] > 100 and k["updates"] > 4 * k["act"] > 0 and k["val_step"] > k["world_step"]
+    assert k["world_step"] > 100 and k["updates"] > 4 * k["act"] > 0 and 0 < k["val_step"] < k["world_step"]
   assert capsys.readouterr().out.count("| overlap |") == 3
 
 

@@ -288,3 +288,34 @@ def test_captured_step_equals_uncaptured(name, device):
     for got, want in zip(*views, strict=True):
       np.testing.assert_array_equal(got, want, err_msg=f"step {step}")
   assert worlds[0].episode.numpy().min() >= T // episode_len  # every world reset along the way
+
+
+@pytest.mark.parametrize("name", ["cartpole-swingup", "humanoid-walk", "mw-reach"])
+def test_worlds_of_two_seeds_in_one_world_step_as_two_worlds(name):
+  """The trainer steps its training and validation worlds (two seeds, their own RNG keys) as one
+  World. Through resets and pool refills each row must be what two Worlds give, random actions
+  included; and two Worlds' checkpoints, joined end to end, resume as the one World."""
+  task, T, ep = tasks.make(name), 12, 5
+  kw = dict(device="cpu", episode_len=ep, sync_every=3)
+  train = World(task, 3, seed=7, rng_keys=[4, 1, 9], **kw)
+  val = World(task, 2, seed=8, rng_keys=[4, 1], **kw)
+  both = World(task, 5, seed=7, rng_keys=[4, 1, 9, 4, 1], seeds=[7, 7, 7, 8, 8], **kw)
+  np.testing.assert_array_equal(both.random_actions().numpy()[:3], train.random_actions().numpy())
+  np.testing.assert_array_equal(both.random_actions().numpy()[3:], val.random_actions().numpy())
+  for step in range(T):
+    a = _fixed_actions(step, 5, both.spec.act_dim)
+    if step == 7:  # a checkpoint of the two, loaded into a fresh joined World, goes on as `both`
+      joined = World(task, 5, seed=7, rng_keys=[4, 1, 9, 4, 1], seeds=[0] * 5, **kw)
+      joined.load_state_dict(World.concat_state_dicts([train.state_dict(), val.state_dict()]))
+      np.testing.assert_array_equal(joined.rng_seed.numpy(), [7, 7, 7, 8, 8])
+      both = joined
+    train.step(a[:3])
+    val.step(a[3:])
+    both.step(a)
+    for attr in ("obs", "final_obs", "reward", "done", "truncated", "episode"):
+      got = getattr(both.torch, attr).numpy()
+      np.testing.assert_array_equal(got[:3], getattr(train.torch, attr).numpy(), err_msg=f"{attr} {step}")
+      np.testing.assert_array_equal(got[3:], getattr(val.torch, attr).numpy(), err_msg=f"{attr} {step}")
+  assert both.episode.numpy().min() >= T // ep  # every world reset along the way
+  with pytest.raises(ValueError, match="seeds"):
+    World(task, 2, device="cpu", seeds=[1, 2, 3])

@@ -15,17 +15,19 @@ built and run through its random phase into the policy phase, and this is measur
   pace, and launching fewer graphs per iteration would not help);
 - each part of it alone, replayed `--iters` times back to back: act, world step, store (with
   TOP's bandit), the RR x E updates (with the schedules), and the validation worlds' act, step and
-  store. Their sum against the iteration says how much of it overlaps;
+  store (with `val_every = 1` they are rows of the training World, so their step is the world
+  step's). Their sum against the iteration says how much of it overlaps;
 - the kernels each part launches: CUDA kernels counted by torch's profiler on a GPU (the world
   step's solver loop runs as often as the state needs); on the CPU the op counts of
   `tools.op_count` (torch ops and Warp launches);
 - the floor: a `World` of the population's worlds stepped alone with fixed actions, in the same run.
 
-A variant is a `+`-joined list of loop settings: `serial` (every part on one stream, the loop's
-order before the validation worlds ran beside it), `concurrent` (`TrainConfig.concurrent`, the
-default), `overlap` (`overlap_updates`, a labelled departure), `compile` (`compile_update`) and
-`eager` (no CUDA graphs), `tf32` (`tf32_matmuls`, a labelled departure). Every row prints the
-settings it really ran with.
+A variant is a `+`-joined list of loop settings: `serial` (every part on one stream),
+`concurrent` (`TrainConfig.concurrent`, the default), `overlap` (`overlap_updates`, a labelled
+departure), `compile` (`compile_update`), `parts` (each part its own CUDA graph, not one graph per
+iteration: `graph_iteration`), `eager` (no CUDA graphs), `ownval` (the validation worlds in a
+`World` of their own: `shared_val_world`) and `tf32` (`tf32_matmuls`, a labelled departure).
+Every row prints the settings it really ran with.
 """
 
 from __future__ import annotations
@@ -52,8 +54,10 @@ VARIANT_FLAGS = {
   "concurrent": {"concurrent": True},
   "overlap": {"overlap_updates": True},
   "compile": {"compile_update": True},
+  "parts": {"graph_iteration": False},
   "eager": {"cuda_graphs": False},
   "tf32": {"tf32_matmuls": True},
+  "ownval": {"shared_val_world": False},
 }
 PARTS = ("act", "world_step", "store", "updates", "val_step")
 
@@ -76,7 +80,7 @@ class Args:
   """Transitions per agent per update (the study: 256)."""
   val_every: int = 1
   """Iterations per validation-world step (`TrainConfig.val_every`)."""
-  variants: tuple[str, ...] = ("serial", "concurrent", "concurrent+compile", "overlap+compile")
+  variants: tuple[str, ...] = ("serial+parts", "concurrent", "concurrent+compile", "overlap+compile")
   """Loop variants, each a `+`-joined list of serial, concurrent, overlap, compile, eager."""
   iters: int = 200
   """Iterations per timed span (whole iterations, and each part alone)."""
@@ -180,14 +184,15 @@ def part_fns(tr: loop.Trainer) -> dict:
       g["snapshot"]()
     tr._updates(n_upd)
 
-  def val_step():
+  def val_step():  # with one World for both sides, its step is the world step's
     g["act_val_policy"]()
-    tr.val_world.step(tr._val.act)
+    if tr.val_world is not tr.world:
+      tr.val_world.step()
     g["store_val"]()
 
   return {
     "act": g["act_train_policy"],
-    "world_step": lambda: tr.world.step(tr._train.act),
+    "world_step": tr.world.step,
     "store": store,
     "updates": updates,
     "val_step": val_step,
@@ -203,11 +208,11 @@ def count_part_kernels(tr: loop.Trainer, fns: dict) -> dict[str, int | None]:
 
     with op_count.hashes_as_one():
       out = {k: op_count.count_torch(fns[k]) for k in ("act", "store", "updates")}
-      out["world_step"] = op_count.count_warp(lambda: op_count.step_uncaptured(tr.world, tr._train.act))
-      out["val_step"] = op_count.count_torch(tr._g["act_val_policy"]) + op_count.count_torch(
-        tr._g["store_val"]
-      )
-      out["val_step"] += op_count.count_warp(lambda: op_count.step_uncaptured(tr.val_world, tr._val.act))
+      out["world_step"] = op_count.count_warp(lambda: op_count.step_uncaptured(tr.world))
+      g = tr._g
+      out["val_step"] = op_count.count_torch(g["act_val_policy"]) + op_count.count_torch(g["store_val"])
+      if tr.val_world is not tr.world:
+        out["val_step"] += op_count.count_warp(lambda: op_count.step_uncaptured(tr.val_world))
     return out
   from torch.profiler import ProfilerActivity, profile
 
@@ -283,6 +288,8 @@ def measure(args: Args, variant: str, root: str) -> dict:
       "compile_update": cfg.compile_update,
       "tf32_matmuls": cfg.tf32_matmuls,
       "cuda_graphs": cfg.cuda_graphs,
+      "graph_iteration": cfg.graph_iteration,
+      "shared_val_world": tr.val_world is tr.world,
     },
     "build_s": build_s,
     "random_iteration_ms": random_ms,
@@ -298,6 +305,7 @@ def measure(args: Args, variant: str, root: str) -> dict:
     "agent_env_steps_per_s": P * E / (it_ms / 1e3),
     "agent_updates_per_s": P * n_upd / (it_ms / 1e3),
     "fallbacks": tr.fallbacks(),
+    "whole_iteration_graphs": len(tr._whole._graphs),
   }
 
 

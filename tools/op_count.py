@@ -95,9 +95,9 @@ def count_warp(fn) -> int:
   return len(timer.records)
 
 
-def step_uncaptured(world, actions) -> None:
-  """One world step with every launch from Python: what the step's captured graph replays."""
-  world.torch.actions.copy_(actions)
+def step_uncaptured(world) -> None:
+  """One world step (with the actions in its buffer) with every launch from Python: what the
+  step's captured graph replays."""
   with wp.ScopedDevice(world.device):
     world._step_body()
 
@@ -137,7 +137,7 @@ def iteration_counts(task: str, configs, seeds, out_dir: str) -> dict[str, int]:
     out = {
       "groups": len(t.groups),
       "act": count_torch(g["act_train_policy"]),
-      "world_step": count_warp(lambda: step_uncaptured(t.world, t._train.act)),
+      "world_step": count_warp(lambda: step_uncaptured(t.world)),
       "store": count_torch(g["store_train"]) + count_torch(g["observe_returns"]),
       "update": count_torch(t._update_once),
     }

@@ -15,10 +15,13 @@ same seed share their random numbers (the same initial weights where the archite
 so are its training worlds' episodes (env_seed, seed, world of the agent): an agent sees the same
 episodes alone or in any population.
 
-Worlds, agent-major. Training: one `World` of P * E worlds, agent p owning worlds [p E, (p + 1) E).
+Worlds, agent-major. Training: P * E worlds, agent p owning worlds [p E, (p + 1) E).
 Validation: one world per agent, stepped with the behaviour policy (uniform random during the
 random phase, then `learner.act`), whose transitions go to a validation replay that is never
-trained on; its steps are not the agent's env steps. Its rate: one validation step every
+trained on; its steps are not the agent's env steps. With `val_every = 1` the validation worlds
+are the last P rows of the training `World` (each side with its own seed and RNG keys, so each
+draws exactly what a World of its own would): one world step per iteration serves both.
+Otherwise they are a `World` of their own. Its rate: one validation step every
 `val_every` iterations, i.e. 1 / (val_every * E) validation transitions per training env step (1
 with the defaults, the training buffer's own rate). Evaluation and overestimation rollouts run on
 worlds of their own (`metrics.Evaluator`), reset at every evaluation point.
@@ -89,6 +92,8 @@ _CHECKPOINT_FORMAT = 1
 # Fields that may differ between a checkpoint and the run resuming it.
 _RESUME_FREE = (
   "cuda_graphs",
+  "graph_iteration",
+  "shared_val_world",
   "concurrent",
   "out_dir",
   "name",
@@ -102,10 +107,12 @@ _RESUME_FREE = (
 
 @dataclasses.dataclass
 class _Side:
-  """One world set of the loop (training or validation) and its static buffers.
+  """One world set of the loop (training or validation): rows of a `World`, and their buffers.
 
   Attributes:
-    world: the worlds, P * W of them, agent-major.
+    world: the world that steps them (the training and validation sides share one when the
+      validation worlds step with every iteration).
+    rows: their rows in that world, P * W of them, agent-major.
     replay: where their transitions go.
     ep_ret: running episode return per world [P W].
     W: worlds per agent.
@@ -114,6 +121,7 @@ class _Side:
   """
 
   world: World
+  rows: slice
   replay: Replay
   ep_ret: torch.Tensor
   W: int
@@ -121,10 +129,12 @@ class _Side:
   live_agents: torch.Tensor
 
   def __post_init__(self):
-    n, a = self.world.nworld, self.world.spec.act_dim
-    dev = self.ep_ret.device
-    self.act = torch.zeros(n, a, device=dev)
-    self.prev_obs = torch.zeros(n, self.world.spec.obs_dim, device=dev)
+    t = self.world.torch
+    # Views of the world's buffers: acting writes the world's action rows directly.
+    self.act, self.obs, self.final_obs = t.actions[self.rows], t.obs[self.rows], t.final_obs[self.rows]
+    self.reward, self.done = t.reward[self.rows], t.done[self.rows]
+    self.terminated, self.truncated = t.terminated[self.rows], t.truncated[self.rows]
+    self.prev_obs = torch.zeros_like(self.obs)
 
   @property
   def live(self) -> torch.Tensor:
@@ -167,6 +177,10 @@ class TrainConfig:
   """Env steps per agent between TensorBoard training scalars, the progress line and health checks."""
   val_every: int = 1
   """Training iterations per validation-world step (1: one validation transition per iteration)."""
+  shared_val_world: bool = True
+  """With `val_every = 1`, the validation worlds are the last rows of the training `World`, so
+  one world step per iteration serves both; False gives them a `World` of their own (the same
+  numbers, with a second world step per iteration)."""
   val_capacity: int = 100_000
   """Validation replay slots per agent (capped like replay_capacity)."""
   overest_states: int = 5
@@ -195,6 +209,10 @@ class TrainConfig:
   run can pass total_steps / 1M to see as many resets as a 1M-step run (a labelled departure)."""
   cuda_graphs: bool = True
   """On CUDA, replay the iteration's parts (acting, storing, each update) as CUDA graphs."""
+  graph_iteration: bool = True
+  """On CUDA with `cuda_graphs`, replay a whole policy iteration (acting, both world steps, the
+  stores, the updates) as one CUDA graph, captured after a few iterations part by part. An
+  iteration with a plasticity schedule due runs part by part. Results are the same either way."""
   concurrent: bool = True
   """On CUDA, run the iteration's independent parts on CUDA streams of their own, so that their
   kernels overlap: each config group's update and acting, and the validation worlds' act, step
@@ -415,12 +433,24 @@ class Trainer:
     # agent sees the same episodes alone or in any population (and every config of one seed too).
     agent_seeds = [s for _, s in self.agent_list]
     keys = [s * E + e for s in agent_seeds for e in range(E)]
-    self.world = World(
-      self.task, P * E, device=self.device, seed=cfg.env_seed, episode_len=ep_len, rng_keys=keys
-    )
-    self.val_world = World(
-      self.task, P, device=self.device, seed=cfg.env_seed + 1, episode_len=ep_len, rng_keys=agent_seeds
-    )
+    if cfg.val_every == 1 and cfg.shared_val_world:
+      # The validation worlds step with every iteration: one World holds both sides, training
+      # worlds first, each side with its own seed, so each draws what it would in a World alone.
+      seeds = [cfg.env_seed] * (P * E) + [cfg.env_seed + 1] * P
+      self.world = World(
+        self.task, P * E + P, device=self.device, seed=cfg.env_seed, episode_len=ep_len,
+        rng_keys=keys + agent_seeds, seeds=seeds,
+      )  # fmt: skip
+      self.val_world = self.world
+      val_rows = slice(P * E, P * E + P)
+    else:
+      self.world = World(
+        self.task, P * E, device=self.device, seed=cfg.env_seed, episode_len=ep_len, rng_keys=keys
+      )
+      self.val_world = World(
+        self.task, P, device=self.device, seed=cfg.env_seed + 1, episode_len=ep_len, rng_keys=agent_seeds
+      )
+      val_rows = slice(0, P)
     T = self.world.episode_len
     iters = -(-cfg.total_steps // E)
     cap = min(cfg.replay_capacity, E * (iters + iters // T + 2))
@@ -470,8 +500,9 @@ class Trainer:
     # The last store's per-agent mean return of the episodes that ended, and whether any did [P].
     self._mean_ret = torch.zeros(P, device=dev)
     self._ended = torch.zeros(P, dtype=torch.bool, device=dev)
-    self._train = _Side(self.world, self.replay, self.ep_ret, E, 0, self._live)
-    self._val = _Side(self.val_world, self.val_replay, self.val_ep_ret, 1, _VAL_COUNTER, self._live)
+    self._train = _Side(self.world, slice(0, P * E), self.replay, self.ep_ret, E, 0, self._live)
+    self._val = _Side(self.val_world, val_rows, self.val_replay, self.val_ep_ret, 1, _VAL_COUNTER, self._live)
+    self._random_act = torch.zeros(self.world.nworld, self.act_dim, device=dev)
     self._streams = graphs.group_streams(dev, len(self.groups)) if cfg.concurrent else None
     self._side = graphs.Streams(dev, ("val", "update"), enabled=cfg.concurrent)
     self._compiled_parts: list[graphs.Compiled] = []
@@ -479,6 +510,8 @@ class Trainer:
       self._compiled(ln.act, f"group {g}'s acting") for g, ln in enumerate(self.population.learners)
     ]
     self._g = self._build_graphs()
+    on_cuda = torch.device(dev).type == "cuda"
+    self._whole = graphs.WholeIteration(dev, enabled=on_cuda and cfg.cuda_graphs and cfg.graph_iteration)
     self.stream = None  # `use_own_stream`: set when running beside other trainers
     self.ckpt = checkpoint.CheckpointManager(self.out_dir / "checkpoints", keep=cfg.keep_checkpoints)
     self.resumed_from = None
@@ -521,23 +554,23 @@ class Trainer:
     return torch.cat(graphs.fork(fns, self._streams))
 
   def _act(self, side: _Side, random_phase: bool) -> None:
-    """Writes the behaviour actions of one world set into side.act, and keeps the obs they see."""
-    world, W = side.world, side.W
-    side.prev_obs.copy_(world.torch.obs)
+    """Writes the behaviour actions of one world set into its action rows, and keeps the obs they
+    see. Random actions come from the world's own stream (`World.random_actions`)."""
+    W = side.W
+    side.prev_obs.copy_(side.obs)
     if random_phase:
-      act = world.random_actions()
+      act = side.world.random_actions(out=self._random_act[: side.world.nworld])[side.rows]
     else:
-      obs = world.torch.obs.view(self.P, W, self.obs_dim)
+      obs = side.obs.view(self.P, W, self.obs_dim)
       act = self._policy_actions(obs, side.counter + self._iter_t).reshape(self.P * W, self.act_dim)
     side.act.copy_(torch.where(side.live, act, 0.0))
 
   def _store(self, side: _Side) -> torch.Tensor:
     """Stores the step's transitions and episode returns; returns the finished returns [P W]."""
-    t = side.world.torch
-    done = t.done
-    next_obs = torch.where(done[:, None], t.final_obs, t.obs)
-    side.replay.add(side.prev_obs, side.act, t.reward, next_obs, t.terminated, t.truncated)
-    side.ep_ret.add_(t.reward)
+    done = side.done
+    next_obs = torch.where(done[:, None], side.final_obs, side.obs)
+    side.replay.add(side.prev_obs, side.act, side.reward, next_obs, side.terminated, side.truncated)
+    side.ep_ret.add_(side.reward)
     finished = torch.where(done, side.ep_ret, 0.0)
     side.ep_ret.masked_fill_(done, 0.0)
     return finished
@@ -549,7 +582,7 @@ class Trainer:
     """`_store` of the training worlds, then the per-agent episode bookkeeping."""
     P, E = self.P, self.E
     finished = self._store(self._train)
-    n_done = self.world.torch.done.view(P, E).sum(dim=1)
+    n_done = self._train.done.view(P, E).sum(dim=1)
     ended = n_done > 0
     self._mean_ret.copy_(finished.view(P, E).sum(dim=1) / n_done.clamp(min=1))
     self._ended.copy_(ended)
@@ -576,46 +609,93 @@ class Trainer:
     return batches
 
   def _iteration(self) -> None:
-    """One iteration (see the module docstring); on CUDA each hot part replays a CUDA graph.
+    """One iteration (see the module docstring).
+
+    On CUDA, a policy iteration with no plasticity schedule due replays as one CUDA graph
+    (`graph_iteration`, captured the first time); any other iteration replays its parts' graphs
+    one by one. Both run `_run_iteration`, so they compute the same thing.
+    """
+    cfg, E, i = self.cfg, self.E, self.iteration
+    random_phase = i * E < cfg.random_steps
+    n_updates = 0 if random_phase else E * cfg.replay_ratio
+    val = i % cfg.val_every == 0
+    whole = self._whole
+    if n_updates and whole.enabled and whole.ready(self._schedule_free(n_updates)):
+      if whole.run(val, lambda: self._run_iteration(val, n_updates, False, direct=True)):
+        self._account_direct(val, n_updates)
+      else:  # the capture failed: part by part, from here on
+        self._run_iteration(val, n_updates, False, direct=False)
+    else:
+      self._run_iteration(val, n_updates, random_phase, direct=False)
+      whole.count_warm(n_updates > 0)
+    self.iteration += 1
+
+  def _schedule_free(self, n_updates: int) -> bool:
+    """Whether no plasticity schedule falls due in the next n_updates updates."""
+    pop = self.population
+    return not any(pop.schedules_due(self.n_updates + k) for k in range(1, n_updates + 1))
+
+  def _run_iteration(self, val: bool, n_updates: int, random_phase: bool, direct: bool) -> None:
+    """The iteration's work, in order. With `direct`, each part's function runs itself (no graph
+    replay) and the host bookkeeping is left to `_account_direct`: the form that a whole-iteration
+    graph captures, and that `tests/test_loop_pipeline.py` runs on the CPU.
 
     With `concurrent`, the validation worlds' act, step and store run on a stream of their own
     beside the training step and the updates (the updates wait only for the validation act, which
     reads the actor they change), and with `overlap_updates` the updates run on another stream
-    beside the training step. Each iteration joins its branches before it ends, so whatever runs
+    beside the training step. The iteration joins its branches before it ends, so whatever runs
     between iterations (evaluation, checkpoints, health checks) sees all of its work.
     """
-    cfg, E, i = self.cfg, self.E, self.iteration
-    random_phase = i * E < cfg.random_steps
     phase = "random" if random_phase else "policy"
-    n_updates = 0 if random_phase else E * cfg.replay_ratio
-    overlap = cfg.overlap_updates and n_updates > 0
-    g, side = self._g, self._side
-    g[f"act_train_{phase}"]()
+    overlap = self.cfg.overlap_updates and n_updates > 0
+    side = self._side
+    if direct:
+      part = {k: g.fn for k, g in self._g.items()}
+      step = World.step_into_capture
+
+      def updates(n):
+        for _ in range(n):
+          part["update"]()
+    else:
+      part, step, updates = self._g, World.step, self._updates
+    part[f"act_train_{phase}"]()
     branches, val_acted = [], None
-    if i % cfg.val_every == 0:
+    one_world = self.val_world is self.world
+    if val and one_world:
+      part[f"act_val_{phase}"]()
+    elif val:
       with side.on("val"):
-        g[f"act_val_{phase}"]()
+        part[f"act_val_{phase}"]()
         val_acted = side.event("val")
-        self.val_world.step(self._val.act)
-        g["store_val"]()
+        step(self.val_world)
+        part["store_val"]()
       branches.append("val")
     if overlap:
-      g["snapshot"]()
+      part["snapshot"]()
       with side.on("update"):
         side.wait(val_acted)
-        self._updates(n_updates)
+        updates(n_updates)
       branches.append("update")
-    self.world.step(self._train.act)
-    g["store_train"]()
+    step(self.world)  # both sides' worlds when they share one
+    part["store_train"]()
+    if val and one_world:
+      part["store_val"]()
     if n_updates and not overlap:
-      g["observe_returns"]()
+      part["observe_returns"]()
       side.wait(val_acted)
-      self._updates(n_updates)
+      updates(n_updates)
     side.join(branches)
     if overlap:
-      g["observe_returns"]()
+      part["observe_returns"]()
     self._iter_t.add_(1)
-    self.iteration += 1
+
+  def _account_direct(self, val: bool, n_updates: int) -> None:
+    """The host bookkeeping of a `direct` iteration (no schedule was due in its updates)."""
+    self.world.after_step()
+    if val and self.val_world is not self.world:
+      self.val_world.after_step()
+    self.n_updates += n_updates
+    self.stat_count += n_updates
 
   def _updates(self, n: int) -> None:
     pop = self.population
@@ -790,7 +870,7 @@ class Trainer:
         k: (_export(v) if isinstance(v, torch.Tensor) else v) for k, v in self.val_replay.state_dict().items()
       },
       "world": world_state_dict(self.world),
-      "val_world": world_state_dict(self.val_world),
+      "val_world": None if self.val_world is self.world else world_state_dict(self.val_world),
       "episodes": {
         "ep_ret": self.ep_ret.clone(),
         "val_ep_ret": self.val_ep_ret.clone(),
@@ -834,8 +914,15 @@ class Trainer:
     self.stat_count = c["stat_count"]
     self.replay.load_state_dict(_to(sd["replay"], self.device))
     self.val_replay.load_state_dict(_to(sd["val_replay"], self.device))
-    load_world_state_dict(self.world, sd["world"])
-    load_world_state_dict(self.val_world, sd["val_world"])
+    # Either layout of the validation worlds (`shared_val_world`) resumes into either.
+    world_sd, val_sd = sd["world"], sd["val_world"]
+    if self.val_world is self.world and val_sd is not None:
+      world_sd = World.concat_state_dicts([world_sd, val_sd])
+    elif self.val_world is not self.world and val_sd is None:
+      world_sd, val_sd = World.split_state_dict(world_sd, self.world.nworld)
+    load_world_state_dict(self.world, world_sd)
+    if self.val_world is not self.world:
+      load_world_state_dict(self.val_world, val_sd)
     e = sd["episodes"]
     for k in ("ep_ret", "val_ep_ret", "last_train_return", "train_episodes"):
       getattr(self, k).copy_(e[k])
@@ -919,6 +1006,8 @@ class Trainer:
     out = {f"graph:{k}": g.error for k, g in self._g.items() if g.error}
     out.update({f"compile:group{g}": e for g, e in self.population.compile_errors().items()})
     out.update({f"compile:{c.name}": c.error for c in self._compiled_parts if c.error})
+    if self._whole.error:
+      out["graph:iteration"] = self._whole.error
     return out
 
   # -- running several trainers together -------------------------------------------------------

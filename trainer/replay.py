@@ -266,7 +266,9 @@ class Replay:
     self._snap = {
       k: torch.zeros((p, e), dtype=torch.int64, device=dev) for k in ("head", "fill", "last_start")
     }
-    self._adds = 0  # host-side count, only for the empty-buffer check
+    # Adds the host has seen, only for the empty-buffer check (a replayed CUDA graph's adds are
+    # not counted: what matters is whether any add ran).
+    self._adds = 0
 
   def _check_fits(self, free_bytes: int | None, reserve_fraction: float) -> None:
     free = free_device_bytes(self.device) if free_bytes is None else int(free_bytes)

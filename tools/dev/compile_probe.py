@@ -3,10 +3,10 @@
     python -m tools.dev.compile_probe --device cuda
 
 For each config (one per network builder: plain, LayerNorm, spectral norm, CReLU, SAM), the
-update is compiled as `sac.compiled_update` compiles it (fullgraph, `trace_autograd_ops`), run
-once on a fixed batch and compared with the eager update from the same state (relative error of
-the parameters after the step). A failed compile prints the end of its traceback, the part the
-loop's fallback warning leaves out. With `--ln-forms`, the LayerNorm configs are also tried with
+update goes through `sac.compiled_update`, as the loop's `compile_update` runs it, once on a fixed
+batch, and is compared with the eager update from the same state (relative error of the
+parameters after the step). A compile that falls back to eager prints the reason with the place
+it was raised. With `--ln-forms`, the LayerNorm configs are also tried with
 the norm written as explicit mean and variance ops, to tell a problem of `F.layer_norm`'s lowering
 from one elsewhere.
 """
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import time
 import traceback
 
 import torch
@@ -26,18 +27,17 @@ from bitterwarp.trainer import config, nets, sac
 @dataclasses.dataclass(frozen=True)
 class Args:
   configs: tuple[str, ...] = (
-    "none+none+none",
     "none+ln+none",
-    "cdq+ln+res",
     "none+sn+none",
     "none+none+crelu",
+    "none+none+sam",
   )
   """Configs to compile (one learner group each)."""
   seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
   """Agents per group."""
   obs_dim: int = 15
   act_dim: int = 4
-  ln_forms: bool = True
+  ln_forms: bool = False
   """Also try LayerNorm as explicit mean/variance ops."""
   device: str = "cuda"
 
@@ -76,16 +76,20 @@ def probe(name: str, args: Args, form: str) -> str:
   batch = _batch(len(args.seeds), cfg.sac.batch_size, args.obs_dim, args.act_dim, args.device)
   st_e = copy.deepcopy(st)
   learner.update(st_e, batch)
-  fn = torch.compile(learner.update, fullgraph=True, dynamic=False)
+  up = sac.compiled_update(learner)  # the loop's own path (its inductor settings, its fallback)
+  t0 = time.perf_counter()
   try:
-    with torch._dynamo.config.patch(trace_autograd_ops=True):
-      fn(st, batch)
-  except Exception:  # noqa: BLE001 (reported in full: that is the point)
+    up(st, batch)
+  except Exception:  # noqa: BLE001 (a failure after the compile: reported in full)
     tb = traceback.format_exc().strip().splitlines()
-    return "FAILED\n    " + "\n    ".join(tb[-25:])
+    return "FAILED after compiling\n    " + "\n    ".join(tb[-25:])
+  if up.error:
+    return f"fell back to eager: {up.error}"
   a, b = _flat(st), _flat(st_e)
   rel = float((a - b).norm() / b.norm())
-  return f"ok, relative difference to eager after one update {rel:.2e}"
+  return (
+    f"compiled in {time.perf_counter() - t0:.0f} s; relative difference to eager after one update {rel:.2e}"
+  )
 
 
 def main(argv=None) -> int:

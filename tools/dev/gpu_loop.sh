@@ -34,10 +34,10 @@ setup)
   ;;
 small)
   # hopper-hop, none+none+none x 10 seeds, RR 2, study sizes; the loop's variants side by side
-  run loop10 420 python -m tools.bench_loop --device cuda --out "$OUT/loop10.json" \
-    --variants serial concurrent concurrent+compile overlap+compile
-  # The LayerNorm update under torch.compile, and with the norm as explicit mean/variance ops
-  run compile_ln 150 python -m tools.dev.compile_probe --configs none+ln+none
+  run loop10 480 python -m tools.bench_loop --device cuda --out "$OUT/loop10.json" --variants serial+parts \
+    concurrent+parts concurrent concurrent+compile overlap+compile overlap+compile+tf32
+  # Every network builder's update under torch.compile (the loop's own path and settings)
+  run compile_probe 200 python -m tools.dev.compile_probe
   ;;
 large)
   # All 80 configs: 8 seeds (640 agents) at RR 2, strict float32 and TF32; 5 seeds (400) at RR 2 and 16
