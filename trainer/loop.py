@@ -735,10 +735,11 @@ class Trainer:
       for name, side in (("train", self._train), ("val", self._val)):
         fn = functools.partial(self._act, side, rnd)
         g[f"act_{name}_{phase}"] = graphs.Graphed(fn, dev, enabled=on and not rnd, name=f"act_{name}")
-    compiled = self._compiled
+    # The stores stay eager: compiled, their in-place writes into the replay became copies of
+    # whole buffers (P = 640 on an H100: 9.1 ms per store against 1.9 eager).
     parts = {
-      "store_train": compiled(self._store_train, "the training store"),
-      "store_val": compiled(self._store_val, "the validation store"),
+      "store_train": self._store_train,
+      "store_val": self._store_val,
       "observe_returns": self._observe_returns,
       "snapshot": self.replay.snapshot,
       "update": self._update_once,
