@@ -261,7 +261,8 @@ def measure(args: Args, variant: str, root: str) -> dict:
   random_ms = 1e3 * _seconds(tr._iteration, dev, args.random_iters) / args.random_iters
   assert tr.steps_done >= cfg.random_steps, "the bench should be in the policy phase now"
   first_policy_s = _seconds(tr._iteration, dev, 1)
-  for _ in range(3):  # the remaining graph captures (Graphed captures at its third call)
+  # The remaining captures: each part's graph at its third call, then the whole iteration's.
+  for _ in range(tr._whole.warm + 3):
     tr._iteration()
   timed = [_spans(tr._iteration, dev, args.iters) for _ in range(args.repeats)]
   spans = [w for _, w in timed]

@@ -4,8 +4,8 @@
 # `bash ../shared/device/stage.sh tyro==1.0.17 docstring-parser==0.18.0 typeguard==4.7.0` prints
 # (parts 1-3 copied to /tmp/stage, each in a call of its own):
 #   bash tools/dev/gpu_loop.sh setup      # part 4 + unpack (carry .device/4 .device/5 .device/6)
-#   bash tools/dev/gpu_loop.sh small      # 10 seeds: bench_loop's variants, the LayerNorm compile
-#   bash tools/dev/gpu_loop.sh large      # 400 and 640 agents at RR 2 and 16; the dog-sized learner
+#   bash tools/dev/gpu_loop.sh small      # 10 seeds: bench_loop's variants side by side
+#   bash tools/dev/gpu_loop.sh large      # every builder compiled; 640 and 400 agents; the dog-sized learner
 #   bash tools/dev/gpu_loop.sh baseline   # ten dm_control SAC processes; MJX next to our env step
 #                                         # (carry .mjx: the wheels of tools/bench_mjx.py's stack)
 # .device/6 holds the Warp kernels compiled here ahead of time (`python -m tools.aot_cache --tasks
@@ -33,20 +33,21 @@ setup)
   python -c "import warp, mujoco_warp, dm_control, tyro; print('stack ok', warp.__version__)"
   ;;
 small)
-  # hopper-hop, none+none+none x 10 seeds, RR 2, study sizes; the loop's variants side by side
-  run loop10 480 python -m tools.bench_loop --device cuda --out "$OUT/loop10.json" --variants serial+parts \
-    concurrent+parts concurrent concurrent+compile overlap+compile overlap+compile+tf32
-  # Every network builder's update under torch.compile (the loop's own path and settings)
-  run compile_probe 200 python -m tools.dev.compile_probe
+  # hopper-hop, none+none+none x 10 seeds, RR 2, study sizes; the loop's variants side by side,
+  # the first as the loop was before (one stream, a graph per part, a validation World of its own)
+  run loop10 570 python -m tools.bench_loop --device cuda --out "$OUT/loop10.json" --iters 150 \
+    --variants serial+parts+ownval serial+parts concurrent concurrent+compile overlap+compile overlap+compile+tf32
   ;;
 large)
-  # All 80 configs: 8 seeds (640 agents) at RR 2, strict float32 and TF32; 5 seeds (400) at RR 2 and 16
-  run loop640 330 python -m tools.bench_loop --device cuda --configs '*' --seeds 0 1 2 3 4 5 6 7 \
+  # Every network builder's update under torch.compile (the loop's own path and settings)
+  run compile_probe 200 python -m tools.dev.compile_probe
+  # All 80 configs: 8 seeds (640 agents) at RR 2, strict float32 and TF32; 5 seeds (400) at RR 16
+  run loop640 240 python -m tools.bench_loop --device cuda --configs '*' --seeds 0 1 2 3 4 5 6 7 \
     --variants concurrent concurrent+tf32 --iters 40 --repeats 2 --random-iters 10 --no-evaluate \
     --out "$OUT/loop640.json"
-  run loop400 240 python -m tools.bench_loop --device cuda --configs '*' --seeds 0 1 2 3 4 --rr 16 \
+  run loop400 120 python -m tools.bench_loop --device cuda --configs '*' --seeds 0 1 2 3 4 --rr 16 \
     --variants concurrent+tf32 --iters 10 --repeats 2 --random-iters 10 --no-evaluate --out "$OUT/loop400_rr16.json"
-  run learner_dog 150 python -m tools.bench_learner --device cuda --pops 640 --precisions fp32 tf32 \
+  run learner_dog 100 python -m tools.bench_learner --device cuda --pops 640 --precisions fp32 tf32 \
     --kernels fused --iters 20 --repeats 3 --no-baseline --out "$OUT/learner_dog.json"
   ;;
 baseline)
