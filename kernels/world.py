@@ -468,45 +468,18 @@ class World:
       actions: (N, nu) actions; copied into `self.actions` unless it is that buffer's view.
         None steps with whatever `self.actions` holds.
     """
-    self._set_actions(actions)
+    if actions is not None:
+      view = self.torch.actions
+      if actions.data_ptr() != view.data_ptr():
+        view.copy_(actions)
     with wp.ScopedDevice(self.device):
       if self._graph is not None:
         wp.capture_launch(self._graph)
       else:
         self._step_body()
-    self.after_step()
-
-  def step_into_capture(self, actions: torch.Tensor | None = None) -> None:
-    """A step's work without its host bookkeeping, for a CUDA graph that the caller captures.
-
-    On a CUDA stream being captured (say by `torch.cuda.graph`, Warp's current stream its twin),
-    the step's kernels join that capture, registered with Warp as external so that mujoco_warp's
-    solver loops and scratch arrays are captured too. Elsewhere the kernels simply run. Either
-    way the caller calls `after_step()` once per step the work stands for (each graph replay).
-    """
-    self._set_actions(actions)
-    with wp.ScopedDevice(self.device):
-      stream = wp.get_stream(self.device) if self.device.is_cuda else None
-      if stream is None or not stream.is_capturing:
-        self._step_body()
-        return
-      wp.capture_begin(stream=stream, force_module_load=False, external=True)
-      try:
-        self._step_body()
-      finally:
-        wp.capture_end(stream=stream)
-
-  def after_step(self) -> None:
-    """The host's part of a step: counts it, and at every `sync_every`-th step calls `sync()`."""
     self._steps_since_sync += 1
     if self._steps_since_sync >= self.sync_every:
       self.sync()
-
-  def _set_actions(self, actions: torch.Tensor | None) -> None:
-    if actions is not None:
-      view = self.torch.actions
-      if actions.data_ptr() != view.data_ptr():
-        view.copy_(actions)
 
   def _physics(self) -> None:
     m, d = self.m, self.d
@@ -823,7 +796,7 @@ class World:
 
     extra = cat("extra")
     extra["counters"] = sum(sd["extra"]["counters"] for sd in sds)  # per World, not per world
-    seeds = [np.asarray(sd.get("seeds", np.full(sd["nworld"], sd["seed"]))) for sd in sds]
+    seeds = [_seeds_of(sd) for sd in sds]
     return {
       "arrays": cat("arrays"),
       "extra": extra,
@@ -841,7 +814,7 @@ class World:
     def part(lo, hi):
       extra = {k: v[lo:hi] for k, v in sd["extra"].items() if k != "counters"}
       extra["counters"] = sd["extra"]["counters"] if lo == 0 else np.zeros_like(sd["extra"]["counters"])
-      seeds = np.asarray(sd.get("seeds", np.full(sd["nworld"], sd["seed"])))[lo:hi]
+      seeds = _seeds_of(sd)[lo:hi]
       return {
         "arrays": {k: v[lo:hi] for k, v in sd["arrays"].items()},
         "extra": extra,
@@ -858,8 +831,7 @@ class World:
     if sd["nworld"] != self.nworld:
       raise ValueError(f"checkpoint has {sd['nworld']} worlds, this world {self.nworld}")
     self.seed = int(sd["seed"])
-    # (a checkpoint from before per-world seeds: every world had the one seed)
-    self.rng_seed.assign(np.asarray(sd.get("seeds", np.full(self.nworld, self.seed)), dtype=np.int32))
+    self.rng_seed.assign(_seeds_of(sd).astype(np.int32))
     live = self.save().arrays
     with wp.ScopedDevice(self.device):
       # (empty arrays, e.g. mocap of a model without mocap bodies, are skipped by `restore`)
@@ -897,6 +869,11 @@ class World:
     with wp.ScopedDevice(self.device):
       loaded = WorldState({k: wp.array(v, dtype=state.arrays[k].dtype) for k, v in host.items()})
     self.restore(loaded, np.arange(self.nworld))
+
+
+def _seeds_of(sd: dict) -> np.ndarray:
+  """The per-world seeds of a `World.state_dict` (one from before per-world seeds: the one seed)."""
+  return np.asarray(sd.get("seeds", np.full(sd["nworld"], sd["seed"])))
 
 
 def _all_false(world: World) -> wp.array:

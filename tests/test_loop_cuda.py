@@ -159,6 +159,19 @@ def test_loop_graphs_and_streams_match_eager(tmp_path):
   np.testing.assert_allclose(r_both, r_eager, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("kw", [{"overlap_updates": True}, {"val_every": 2}])
+def test_loop_branches_on_streams_match_one_stream(tmp_path, kw):
+  """The iteration's stream branches change no number: the updates beside the training step
+  (`overlap_updates`), and a validation World of its own beside both (val_every 2)."""
+  torch.backends.cuda.matmul.allow_tf32 = False
+  one, r_one, _ = _run(tmp_path, "one", concurrent=False, **kw)
+  many, r_many, _ = _run(tmp_path, "many", concurrent=True, **kw)
+  for g, (a, b) in enumerate(zip(one, many, strict=True)):
+    assert torch.isfinite(a).all(), g
+    np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-5, atol=1e-6, err_msg=f"group {g}")
+  np.testing.assert_allclose(r_many, r_one, rtol=1e-4, atol=1e-4)
+
+
 def test_fused_random_bits_equal_torch_ops():
   """The fused jiterator kernel draws exactly the bits of the torch-op hash, for every stream."""
   from bitterwarp.trainer import prng

@@ -14,7 +14,6 @@ import pytest
 import torch
 
 from bitterwarp.kernels.world import World
-from bitterwarp.trainer import graphs
 from bitterwarp.trainer.loop import TrainConfig, Trainer
 
 torch.set_num_threads(1)
@@ -104,27 +103,6 @@ def test_pipelined_iteration_equals_the_replaced_order(tmp_path):
   resets = sum(int(st.resets.sum()) for st in new.population.states)
   assert resets > 0, "no reset happened: the test would miss them"
   _assert_equal(_state(new), _state(old))
-
-
-def test_whole_iteration_form_equals_the_parts(tmp_path):
-  """The form a whole-iteration CUDA graph captures (each part's function called directly, the
-  world's step without its bookkeeping, which `_account_direct` does after) equals the parts run
-  one by one, through schedules (run part by part) and world syncs (after each direct step)."""
-  parts, whole = Trainer(_cfg(tmp_path / "p")), Trainer(_cfg(tmp_path / "w"))
-  whole._whole = graphs.WholeIteration("cpu", enabled=True)  # on the CPU `run` calls the function
-  ran = []
-  run = whole._whole.run
-  whole._whole.run = lambda key, fn: ran.append(key) or run(key, fn)
-  for _ in range(60):  # 20-step episodes: a world sync every 20 iterations
-    parts._iteration()
-    parts._run_held_schedules()
-    whole._iteration()
-    whole._run_held_schedules()
-  assert 30 < len(ran) < 42, len(ran)  # 45 policy iterations, 3 warm, those with a reset due not
-  sp, sw = _state(parts), _state(whole)
-  sp["replay"].pop("adds"), sw["replay"].pop("adds")  # the host does not count a graph's adds
-  sp["val_replay"].pop("adds"), sw["val_replay"].pop("adds")
-  _assert_equal(sp, sw)
 
 
 def _joined_state(t: Trainer) -> dict:

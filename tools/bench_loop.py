@@ -24,9 +24,9 @@ built and run through its random phase into the policy phase, and this is measur
 
 A variant is a `+`-joined list of loop settings: `serial` (every part on one stream),
 `concurrent` (`TrainConfig.concurrent`, the default), `overlap` (`overlap_updates`, a labelled
-departure), `compile` (`compile_update`), `parts` (each part its own CUDA graph, not one graph per
-iteration: `graph_iteration`), `eager` (no CUDA graphs), `ownval` (the validation worlds in a
-`World` of their own: `shared_val_world`) and `tf32` (`tf32_matmuls`, a labelled departure).
+departure), `compile` (`compile_update`), `eager` (no CUDA graphs), `ownval` (the validation
+worlds in a `World` of their own: `shared_val_world`) and `tf32` (`tf32_matmuls`, a labelled
+departure).
 Every row prints the settings it really ran with.
 """
 
@@ -54,7 +54,6 @@ VARIANT_FLAGS = {
   "concurrent": {"concurrent": True},
   "overlap": {"overlap_updates": True},
   "compile": {"compile_update": True},
-  "parts": {"graph_iteration": False},
   "eager": {"cuda_graphs": False},
   "tf32": {"tf32_matmuls": True},
   "ownval": {"shared_val_world": False},
@@ -80,7 +79,7 @@ class Args:
   """Transitions per agent per update (the study: 256)."""
   val_every: int = 1
   """Iterations per validation-world step (`TrainConfig.val_every`)."""
-  variants: tuple[str, ...] = ("serial+parts", "concurrent", "concurrent+compile", "overlap+compile")
+  variants: tuple[str, ...] = ("serial+ownval", "concurrent", "concurrent+compile", "overlap+compile")
   """Loop variants, each a `+`-joined list of serial, concurrent, overlap, compile, eager."""
   iters: int = 200
   """Iterations per timed span (whole iterations, and each part alone)."""
@@ -261,8 +260,7 @@ def measure(args: Args, variant: str, root: str) -> dict:
   random_ms = 1e3 * _seconds(tr._iteration, dev, args.random_iters) / args.random_iters
   assert tr.steps_done >= cfg.random_steps, "the bench should be in the policy phase now"
   first_policy_s = _seconds(tr._iteration, dev, 1)
-  # The remaining captures: each part's graph at its third call, then the whole iteration's.
-  for _ in range(tr._whole.warm + 3):
+  for _ in range(3):  # the remaining graph captures (Graphed captures at its third call)
     tr._iteration()
   timed = [_spans(tr._iteration, dev, args.iters) for _ in range(args.repeats)]
   spans = [w for _, w in timed]
@@ -289,7 +287,6 @@ def measure(args: Args, variant: str, root: str) -> dict:
       "compile_update": cfg.compile_update,
       "tf32_matmuls": cfg.tf32_matmuls,
       "cuda_graphs": cfg.cuda_graphs,
-      "graph_iteration": cfg.graph_iteration,
       "shared_val_world": tr.val_world is tr.world,
     },
     "build_s": build_s,
@@ -306,7 +303,6 @@ def measure(args: Args, variant: str, root: str) -> dict:
     "agent_env_steps_per_s": P * E / (it_ms / 1e3),
     "agent_updates_per_s": P * n_upd / (it_ms / 1e3),
     "fallbacks": tr.fallbacks(),
-    "whole_iteration_graphs": len(tr._whole._graphs),
   }
 
 

@@ -81,63 +81,6 @@ class Graphed:
     return out
 
 
-class WholeIteration:
-  """A training iteration as one CUDA graph, one graph per kind of iteration (`key`).
-
-  The loop runs its first iterations part by part (`count_warm`): their calls compile, settle the
-  allocator and capture the parts' own graphs. Once `warm` of them have run (`ready`), `run(key, fn)`
-  captures `fn` (the iteration's work, written to launch every kernel itself: no graph replays and
-  no host syncs inside) into a graph on a stream of its own, then replays it, that time and every
-  later time. The caller does the host's bookkeeping for each run. A capture that fails warns,
-  keeps its reason in `error`, turns the whole-iteration graphs off and returns False; the caller
-  then runs that iteration part by part, as every later one. On the CPU, `run` calls `fn`.
-
-  Args:
-    device: torch device.
-    enabled: False: `ready` is always False.
-    warm: policy iterations part by part before the first capture.
-  """
-
-  def __init__(self, device, enabled: bool = True, warm: int = 3):
-    self.cuda = torch.device(device).type == "cuda"
-    self.enabled, self.warm = enabled, warm
-    self.error = ""
-    self._warmed = 0
-    self._graphs: dict = {}
-    self._stream = torch.cuda.Stream(device=device) if enabled and self.cuda else None
-    self._wp_stream = wp.stream_from_torch(self._stream) if self._stream is not None else None
-
-  def count_warm(self, policy: bool) -> None:
-    """Counts an iteration run part by part (only those with updates warm the graph's parts)."""
-    self._warmed += int(policy)
-
-  def ready(self, allowed: bool) -> bool:
-    """Whether to run this iteration through `run` (enabled, warm, and allowed by the caller)."""
-    return self.enabled and allowed and self._warmed >= self.warm
-
-  def run(self, key, fn: Callable[[], None]) -> bool:
-    """Replays the graph of `key`, capturing `fn` first; False if the capture failed."""
-    if not self.cuda:
-      fn()
-      return True
-    g = self._graphs.get(key)
-    if g is None:
-      g = torch.cuda.CUDAGraph()
-      try:
-        with torch.cuda.graph(g, stream=self._stream), wp.ScopedStream(self._wp_stream, sync_enter=False):
-          fn()
-      except Exception as e:  # say so once, and go on part by part
-        self.enabled, self.error = False, f"{type(e).__name__}: {e}"
-        log.warning(
-          "CUDA graph capture of the whole iteration failed, running it part by part: %s", self.error
-        )
-        torch.cuda.synchronize()
-        return False
-      self._graphs[key] = g
-    g.replay()
-    return True
-
-
 _RECOMPILE_LIMIT = 64
 
 

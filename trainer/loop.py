@@ -92,7 +92,6 @@ _CHECKPOINT_FORMAT = 1
 # Fields that may differ between a checkpoint and the run resuming it.
 _RESUME_FREE = (
   "cuda_graphs",
-  "graph_iteration",
   "shared_val_world",
   "concurrent",
   "out_dir",
@@ -209,10 +208,6 @@ class TrainConfig:
   run can pass total_steps / 1M to see as many resets as a 1M-step run (a labelled departure)."""
   cuda_graphs: bool = True
   """On CUDA, replay the iteration's parts (acting, storing, each update) as CUDA graphs."""
-  graph_iteration: bool = True
-  """On CUDA with `cuda_graphs`, replay a whole policy iteration (acting, both world steps, the
-  stores, the updates) as one CUDA graph, captured after a few iterations part by part. An
-  iteration with a plasticity schedule due runs part by part. Results are the same either way."""
   concurrent: bool = True
   """On CUDA, run the iteration's independent parts on CUDA streams of their own, so that their
   kernels overlap: each config group's update and acting, and the validation worlds' act, step
@@ -510,8 +505,6 @@ class Trainer:
       self._compiled(ln.act, f"group {g}'s acting") for g, ln in enumerate(self.population.learners)
     ]
     self._g = self._build_graphs()
-    on_cuda = torch.device(dev).type == "cuda"
-    self._whole = graphs.WholeIteration(dev, enabled=on_cuda and cfg.cuda_graphs and cfg.graph_iteration)
     self.stream = None  # `use_own_stream`: set when running beside other trainers
     self.ckpt = checkpoint.CheckpointManager(self.out_dir / "checkpoints", keep=cfg.keep_checkpoints)
     self.resumed_from = None
@@ -609,93 +602,53 @@ class Trainer:
     return batches
 
   def _iteration(self) -> None:
-    """One iteration (see the module docstring).
+    """One iteration (see the module docstring); on CUDA each hot part replays a CUDA graph.
 
-    On CUDA, a policy iteration with no plasticity schedule due replays as one CUDA graph
-    (`graph_iteration`, captured the first time); any other iteration replays its parts' graphs
-    one by one. Both run `_run_iteration`, so they compute the same thing.
+    With `concurrent`, the validation worlds' act, step and store (when they are a World of their
+    own) run on a stream of their own beside the training step and the updates (the updates wait
+    only for the validation act, which reads the actor they change), and with `overlap_updates`
+    the updates run on another stream beside the training step. The iteration joins its branches
+    before it ends, so whatever runs between iterations (evaluation, checkpoints, health checks)
+    sees all of its work.
     """
     cfg, E, i = self.cfg, self.E, self.iteration
     random_phase = i * E < cfg.random_steps
+    phase = "random" if random_phase else "policy"
     n_updates = 0 if random_phase else E * cfg.replay_ratio
     val = i % cfg.val_every == 0
-    whole = self._whole
-    if n_updates and whole.enabled and whole.ready(self._schedule_free(n_updates)):
-      if whole.run(val, lambda: self._run_iteration(val, n_updates, False, direct=True)):
-        self._account_direct(val, n_updates)
-      else:  # the capture failed: part by part, from here on
-        self._run_iteration(val, n_updates, False, direct=False)
-    else:
-      self._run_iteration(val, n_updates, random_phase, direct=False)
-      whole.count_warm(n_updates > 0)
-    self.iteration += 1
-
-  def _schedule_free(self, n_updates: int) -> bool:
-    """Whether no plasticity schedule falls due in the next n_updates updates."""
-    pop = self.population
-    return not any(pop.schedules_due(self.n_updates + k) for k in range(1, n_updates + 1))
-
-  def _run_iteration(self, val: bool, n_updates: int, random_phase: bool, direct: bool) -> None:
-    """The iteration's work, in order. With `direct`, each part's function runs itself (no graph
-    replay) and the host bookkeeping is left to `_account_direct`: the form that a whole-iteration
-    graph captures, and that `tests/test_loop_pipeline.py` runs on the CPU.
-
-    With `concurrent`, the validation worlds' act, step and store run on a stream of their own
-    beside the training step and the updates (the updates wait only for the validation act, which
-    reads the actor they change), and with `overlap_updates` the updates run on another stream
-    beside the training step. The iteration joins its branches before it ends, so whatever runs
-    between iterations (evaluation, checkpoints, health checks) sees all of its work.
-    """
-    phase = "random" if random_phase else "policy"
-    overlap = self.cfg.overlap_updates and n_updates > 0
-    side = self._side
-    if direct:
-      part = {k: g.fn for k, g in self._g.items()}
-      step = World.step_into_capture
-
-      def updates(n):
-        for _ in range(n):
-          part["update"]()
-    else:
-      part, step, updates = self._g, World.step, self._updates
-    part[f"act_train_{phase}"]()
+    overlap = cfg.overlap_updates and n_updates > 0
+    g, side = self._g, self._side
+    g[f"act_train_{phase}"]()
     branches, val_acted = [], None
     one_world = self.val_world is self.world
     if val and one_world:
-      part[f"act_val_{phase}"]()
+      g[f"act_val_{phase}"]()
     elif val:
       with side.on("val"):
-        part[f"act_val_{phase}"]()
+        g[f"act_val_{phase}"]()
         val_acted = side.event("val")
-        step(self.val_world)
-        part["store_val"]()
+        self.val_world.step()
+        g["store_val"]()
       branches.append("val")
     if overlap:
-      part["snapshot"]()
+      g["snapshot"]()
       with side.on("update"):
         side.wait(val_acted)
-        updates(n_updates)
+        self._updates(n_updates)
       branches.append("update")
-    step(self.world)  # both sides' worlds when they share one
-    part["store_train"]()
+    self.world.step()  # both sides' worlds when they share one
+    g["store_train"]()
     if val and one_world:
-      part["store_val"]()
+      g["store_val"]()
     if n_updates and not overlap:
-      part["observe_returns"]()
+      g["observe_returns"]()
       side.wait(val_acted)
-      updates(n_updates)
+      self._updates(n_updates)
     side.join(branches)
     if overlap:
-      part["observe_returns"]()
+      g["observe_returns"]()
     self._iter_t.add_(1)
-
-  def _account_direct(self, val: bool, n_updates: int) -> None:
-    """The host bookkeeping of a `direct` iteration (no schedule was due in its updates)."""
-    self.world.after_step()
-    if val and self.val_world is not self.world:
-      self.val_world.after_step()
-    self.n_updates += n_updates
-    self.stat_count += n_updates
+    self.iteration += 1
 
   def _updates(self, n: int) -> None:
     pop = self.population
@@ -1007,8 +960,6 @@ class Trainer:
     out = {f"graph:{k}": g.error for k, g in self._g.items() if g.error}
     out.update({f"compile:group{g}": e for g, e in self.population.compile_errors().items()})
     out.update({f"compile:{c.name}": c.error for c in self._compiled_parts if c.error})
-    if self._whole.error:
-      out["graph:iteration"] = self._whole.error
     return out
 
   # -- running several trainers together -------------------------------------------------------

@@ -34,9 +34,9 @@ setup)
   ;;
 small)
   # hopper-hop, none+none+none x 10 seeds, RR 2, study sizes; the loop's variants side by side,
-  # the first as the loop was before (one stream, a graph per part, a validation World of its own)
+  # the first as the loop was before (one stream, a validation World of its own)
   run loop10 570 python -m tools.bench_loop --device cuda --out "$OUT/loop10.json" --iters 150 \
-    --variants serial+parts+ownval serial+parts concurrent concurrent+compile overlap+compile overlap+compile+tf32
+    --variants serial+ownval serial concurrent concurrent+compile overlap+compile overlap+compile+tf32
   ;;
 large)
   # Every network builder's update under torch.compile (the loop's own path and settings)
