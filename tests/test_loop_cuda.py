@@ -159,6 +159,20 @@ def test_loop_graphs_and_streams_match_eager(tmp_path):
   np.testing.assert_allclose(r_both, r_eager, rtol=1e-4, atol=1e-4)
 
 
+def test_tf32_matmuls_sets_the_switch_and_stays_close(tmp_path):
+  """`tf32_matmuls` turns torch's TF32 switch on for the run; the run stays near strict float32."""
+  torch.backends.cuda.matmul.allow_tf32 = False
+  strict, r_strict, _ = _run(tmp_path, "strict")
+  assert not torch.backends.cuda.matmul.allow_tf32
+  tf32, r_tf32, _ = _run(tmp_path, "tf32", tf32_matmuls=True)
+  assert torch.backends.cuda.matmul.allow_tf32
+  torch.backends.cuda.matmul.allow_tf32 = False
+  for g, (a, b) in enumerate(zip(strict, tf32, strict=True)):
+    assert torch.isfinite(b).all(), g
+    assert not torch.equal(a, b), f"group {g}: TF32 changed nothing"
+    assert float((a - b).norm() / a.norm()) < 0.2, g  # 400 steps of training amplify rounding
+
+
 @pytest.mark.parametrize("kw", [{"overlap_updates": True}, {"val_every": 2}])
 def test_loop_branches_on_streams_match_one_stream(tmp_path, kw):
   """The iteration's stream branches change no number: the updates beside the training step

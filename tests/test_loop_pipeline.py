@@ -200,3 +200,15 @@ def test_overlap_updates_changes_only_what_it_says(tmp_path):
     over._iteration()
   a, b = exact.population.states[0].critic["w0"], over.population.states[0].critic["w0"]
   assert not torch.equal(a, b)
+
+
+def test_tf32_matmuls_is_a_labelled_departure_and_leaves_the_cpu_alone(tmp_path):
+  """`tf32_matmuls` is listed among the run's departures; on CUDA it sets torch's process-wide
+  TF32 switch for matrix products (checked in `tests/test_loop_cuda.py`'s runs), on the CPU it
+  touches nothing."""
+  before = torch.backends.cuda.matmul.allow_tf32
+  cfg = _cfg(tmp_path, tf32_matmuls=True)
+  assert any(d.startswith("tf32_matmuls") for d in cfg.departures())
+  assert not any(d.startswith("tf32_matmuls") for d in _cfg(tmp_path).departures())
+  Trainer(cfg)
+  assert torch.backends.cuda.matmul.allow_tf32 == before

@@ -185,3 +185,26 @@ def test_compiled_update_matches_eager():
       got, want = b[k].detach().numpy(), a[k].detach().numpy()
       np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5, err_msg=f"agent {p}: {k}")
   assert not torch.equal(eager.states[0].critic["w0"], sac.Population(group, OD, A).states[0].critic["w0"])
+
+
+def test_compiled_parts_of_many_groups_all_compile(monkeypatch):
+  """One method compiles once per learner group: all 80 configs are 9 groups, more than dynamo's
+  default recompile limit of 8 (a part past it would fall back to eager, or fail)."""
+  from bitterwarp.trainer import graphs
+
+  real = torch.compile
+  monkeypatch.setattr(torch, "compile", lambda fn, **kw: real(fn, backend="eager", **kw))
+  torch._dynamo.reset()
+
+  class Group:  # groups differ in size, as learner groups do: each is a compile of its own
+    def __init__(self, k):
+      self.w = torch.full((k + 1,), float(k))
+
+    def act(self, x):
+      return torch.tanh(x * self.w)
+
+  parts = [graphs.Compiled(Group(k).act, f"group {k}") for k in range(12)]
+  for k, part in enumerate(parts):
+    x = torch.linspace(-1, 1, k + 1)
+    np.testing.assert_allclose(part(x).numpy(), torch.tanh(x * k).numpy(), rtol=1e-6)
+  assert all(p.compiled for p in parts), [p.error for p in parts]

@@ -218,10 +218,9 @@ class TrainConfig:
   on a stream of their own). The newest transition enters the samples one iteration later, and
   TOP's bandit sees t's episode returns after t's updates."""
   compile_update: bool = False
-  """Run the iteration's torch parts through `torch.compile`: each group's update
-  (`sac.compiled_update`), its acting, and the stores. Far fewer kernel launches on CUDA; results
-  equal eager's up to float rounding (not bit for bit). A part whose compile fails runs eagerly
-  and is listed in the run summary's `fallbacks`."""
+  """Run each group's update (`sac.compiled_update`) and acting through `torch.compile`: far
+  fewer kernel launches on CUDA; results equal eager's up to float rounding (not bit for bit). A
+  part whose compile fails runs eagerly and is listed in the run summary's `fallbacks`."""
   tf32_matmuls: bool = False
   """A labelled departure: on CUDA, float32 matrix products run on TF32 tensor cores
   (`torch.backends.cuda.matmul.allow_tf32`, set for the whole process). JAX's default precision on
