@@ -22,6 +22,7 @@ from bitterwarp.tools import train as train_cli
 from bitterwarp.trainer import config
 from bitterwarp.trainer import logging as runlog
 from bitterwarp.trainer.loop import TrainConfig, Trainer, _export
+from trees import assert_tree_equal
 
 torch.set_num_threads(1)
 
@@ -81,26 +82,6 @@ def runs(tmp_path_factory):
   return {"root": root, "A": a, "summary_A": summary_a, "C": c, "summary_C": summary_c}
 
 
-def _assert_tree_equal(a, b, path="state"):
-  if isinstance(a, torch.Tensor):
-    assert a.dtype == b.dtype and a.shape == b.shape, path
-    assert torch.equal(a, b) or torch.equal(torch.nan_to_num(a), torch.nan_to_num(b)), path
-  elif isinstance(a, np.ndarray):
-    np.testing.assert_array_equal(a, b, err_msg=path)
-  elif isinstance(a, dict):
-    assert a.keys() == b.keys(), path
-    for k in a:
-      _assert_tree_equal(a[k], b[k], f"{path}.{k}")
-  elif isinstance(a, (list, tuple)):
-    assert len(a) == len(b), path
-    for i, (x, y) in enumerate(zip(a, b, strict=True)):
-      _assert_tree_equal(x, y, f"{path}[{i}]")
-  elif isinstance(a, float) and math.isnan(a):
-    assert isinstance(b, float) and math.isnan(b), path
-  else:
-    assert a == b, f"{path}: {a!r} != {b!r}"
-
-
 def _rows_without_timing(rows):
   return [{k: v for k, v in r.items() if k != "eval_seconds"} for r in rows]
 
@@ -134,7 +115,7 @@ def test_end_to_end_run_logs_finite_metrics_per_eval_point(runs):
   a._g["update"].error = ""
   # The Parquet file holds the same rows; TensorBoard and checkpoints were written.
   out = Path(summary["parquet"])
-  _assert_tree_equal(runlog.read_parquet(out), rows)
+  assert_tree_equal(runlog.read_parquet(out), rows)
   assert list((out.parent / "tb").glob("events.out.tfevents.*"))
   assert a.ckpt.checkpoints()[-1][0] == N
   # Training replay: one transition per env step; validation: one per val_every iterations.
@@ -153,10 +134,10 @@ def test_resume_is_bit_exact(runs):
   sa, sc = a.state_dict(), c.state_dict()
   for k in ("config", "rows"):  # the run directory differs; rows are compared below
     del sa[k], sc[k]
-  _assert_tree_equal(sa, sc)
-  _assert_tree_equal(_rows_without_timing(runs["summary_A"]["rows"]), _rows_without_timing(c.rows))
+  assert_tree_equal(sa, sc)
+  assert_tree_equal(_rows_without_timing(runs["summary_A"]["rows"]), _rows_without_timing(c.rows))
   # The resumed run's Parquet file equals the straight run's.
-  _assert_tree_equal(
+  assert_tree_equal(
     _rows_without_timing(runlog.read_parquet(runs["summary_C"]["parquet"])),
     _rows_without_timing(runs["summary_A"]["rows"]),
   )
@@ -193,11 +174,11 @@ def test_nan_agent_is_stopped_and_neighbours_train_on(runs, caplog):
     for j in range(S):
       if g == 0 and j == 0:
         continue
-      _assert_tree_equal(_agent_slices(ed, S, j), _agent_slices(ea, S, j), f"group {g} agent {j}")
+      assert_tree_equal(_agent_slices(ed, S, j), _agent_slices(ea, S, j), f"group {g} agent {j}")
   clean = {(r["agent"], r["eval_index"]): r for r in _rows_without_timing(runs["summary_A"]["rows"])}
   for r in _rows_without_timing(summary["rows"]):
     if r["agent"] != 0:
-      _assert_tree_equal(r, clean[(r["agent"], r["eval_index"])])
+      assert_tree_equal(r, clean[(r["agent"], r["eval_index"])])
 
 
 def test_hopper_run_and_resume_bit_exact(tmp_path):
@@ -216,8 +197,8 @@ def test_hopper_run_and_resume_bit_exact(tmp_path):
   sa, sc = a.state_dict(), c.state_dict()
   for k in ("config", "rows"):
     del sa[k], sc[k]
-  _assert_tree_equal(sa, sc)
-  _assert_tree_equal(_rows_without_timing(rows), _rows_without_timing(c.rows))
+  assert_tree_equal(sa, sc)
+  assert_tree_equal(_rows_without_timing(rows), _rows_without_timing(c.rows))
 
 
 def test_resume_refuses_another_runs_checkpoint(runs):
@@ -290,7 +271,7 @@ def test_evaluation_at_a_reset_step_sees_the_agent_before_the_reset(tmp_path):
     a, b = dict(by[("none+none+none", step)]), dict(by[("none+none+res", step)])
     for r in (a, b):
       del r["config"], r["agent"]
-    _assert_tree_equal(a, b, f"step {step}")
+    assert_tree_equal(a, b, f"step {step}")
   assert by[("none+none+none", 100)]["return"] != by[("none+none+res", 100)]["return"]
 
 
@@ -307,4 +288,4 @@ def test_evaluation_timing_does_not_change_training(tmp_path):
   b = Trainer(_reset_cfg(tmp_path / "B", configs=configs, eval_interval=30))
   b.run()
   assert b.population.states[0].resets.tolist() == [0, 1, 0] and a.n_updates == b.n_updates
-  _assert_tree_equal(_export(a.population.states[0]), _export(b.population.states[0]))
+  assert_tree_equal(_export(a.population.states[0]), _export(b.population.states[0]))

@@ -9,12 +9,12 @@ labelled `overlap_updates` option (updates that sample before the step's store).
   never the slots that store writes, also once the ring has wrapped; the run resumes bit-exactly.
 """
 
-import numpy as np
 import pytest
 import torch
 
 from bitterwarp.kernels.world import World
 from bitterwarp.trainer.loop import TrainConfig, Trainer
+from trees import assert_tree_equal
 
 torch.set_num_threads(1)
 
@@ -77,22 +77,6 @@ def _state(t: Trainer) -> dict:
   return sd
 
 
-def _assert_equal(a, b, path="state"):
-  if isinstance(a, torch.Tensor):
-    assert torch.equal(torch.nan_to_num(a), torch.nan_to_num(b)), path
-  elif isinstance(a, np.ndarray):
-    np.testing.assert_array_equal(a, b, err_msg=path)
-  elif isinstance(a, dict):
-    assert a.keys() == b.keys(), path
-    for k in a:
-      _assert_equal(a[k], b[k], f"{path}.{k}")
-  elif isinstance(a, (list, tuple)):
-    for i, (x, y) in enumerate(zip(a, b, strict=True)):
-      _assert_equal(x, y, f"{path}[{i}]")
-  else:
-    assert a == b or (a != a and b != b), path
-
-
 def test_pipelined_iteration_equals_the_replaced_order(tmp_path):
   new, old = Trainer(_cfg(tmp_path / "new")), Trainer(_cfg(tmp_path / "old"))
   for _ in range(60):  # 15 random iterations, then 45 with updates, resets and TOP's bandit
@@ -102,7 +86,7 @@ def test_pipelined_iteration_equals_the_replaced_order(tmp_path):
     old._run_held_schedules()
   resets = sum(int(st.resets.sum()) for st in new.population.states)
   assert resets > 0, "no reset happened: the test would miss them"
-  _assert_equal(_state(new), _state(old))
+  assert_tree_equal(_state(new), _state(old))
 
 
 def _joined_state(t: Trainer) -> dict:
@@ -125,14 +109,14 @@ def test_shared_validation_rows_equal_a_world_of_their_own(tmp_path):
   assert len(shared.run()["rows"]) == 2 * 4  # two evaluation points of four agents
   own.run()
   want = _joined_state(shared)
-  _assert_equal(_joined_state(own), want)
+  assert_tree_equal(_joined_state(own), want)
   for first, then in ((False, True), (True, False)):
     d = tmp_path / f"resume-{first}"
     Trainer(_cfg(d, shared_val_world=first, **kw)).run(until=50)
     resumed = Trainer(_cfg(d, shared_val_world=then, **kw))
     assert resumed.resumed_from == 50 and (resumed.val_world is resumed.world) == then
     resumed.run()
-    _assert_equal(_joined_state(resumed), want)
+    assert_tree_equal(_joined_state(resumed), want)
 
 
 def _untimed(rows):
@@ -185,7 +169,7 @@ def test_overlap_updates_resume_bit_exact(tmp_path):
   sa, sc = _state(a), _state(c)
   for s in (sa, sc):
     s["rows"] = _untimed(s["rows"])
-  _assert_equal(sa, sc)
+  assert_tree_equal(sa, sc)
 
 
 def test_overlap_updates_changes_only_what_it_says(tmp_path):
@@ -194,7 +178,7 @@ def test_overlap_updates_changes_only_what_it_says(tmp_path):
   for _ in range(15):  # the random phase: no updates, nothing to overlap
     exact._iteration()
     over._iteration()
-  _assert_equal(_state(exact)["replay"], _state(over)["replay"])
+  assert_tree_equal(_state(exact)["replay"], _state(over)["replay"])
   for _ in range(3):
     exact._iteration()
     over._iteration()

@@ -129,7 +129,8 @@ class Compiled:
     # a large population has more of those than dynamo's default limit of 8 allows.
     dynamo = torch._dynamo.config.patch(trace_autograd_ops=self._autograd, recompile_limit=_RECOMPILE_LIMIT)
     # Inductor's loop reordering after fusion fails on the LayerNorm update's backward with a bare
-    # assertion in its scheduler (`reorder_loops_by_dep_pair`; torch 2.11, H200, 2026-12-21).
+    # assertion in its scheduler (`reorder_loops_by_dep_pair`; torch 2.11, 2026-12-21); without it
+    # every network builder compiles (tools/dev/compile_probe.py on an H100).
     with dynamo, torch._inductor.config.patch(loop_ordering_after_fusion=False):
       return self._fn(*args, **kwargs)
 

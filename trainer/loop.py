@@ -499,9 +499,9 @@ class Trainer:
     self._random_act = torch.zeros(self.world.nworld, self.act_dim, device=dev)
     self._streams = graphs.group_streams(dev, len(self.groups)) if cfg.concurrent else None
     self._side = graphs.Streams(dev, ("val", "update"), enabled=cfg.concurrent)
-    self._compiled_parts: list[graphs.Compiled] = []
     self._acts = [
-      self._compiled(ln.act, f"group {g}'s acting") for g, ln in enumerate(self.population.learners)
+      graphs.Compiled(ln.act, f"group {g}'s acting") if cfg.compile_update else ln.act
+      for g, ln in enumerate(self.population.learners)
     ]
     self._g = self._build_graphs()
     self.stream = None  # `use_own_stream`: set when running beside other trainers
@@ -669,14 +669,6 @@ class Trainer:
       n_updates, batches = self._held_schedules
       self._held_schedules = None
       self.population.after_update(n_updates, batches)
-
-  def _compiled(self, fn, name: str):
-    """fn through `graphs.Compiled` with `compile_update` (kept for `fallbacks`), else fn."""
-    if not self.cfg.compile_update:
-      return fn
-    c = graphs.Compiled(fn, name)
-    self._compiled_parts.append(c)
-    return c
 
   def _build_graphs(self) -> dict[str, graphs.Graphed]:
     """The iteration's parts, each a `graphs.Graphed` (CUDA graphs on CUDA, plain calls on CPU)."""
@@ -958,7 +950,7 @@ class Trainer:
     (`graphs.Graphed`) or a failed `torch.compile` (`graphs.Compiled`)."""
     out = {f"graph:{k}": g.error for k, g in self._g.items() if g.error}
     out.update({f"compile:group{g}": e for g, e in self.population.compile_errors().items()})
-    out.update({f"compile:{c.name}": c.error for c in self._compiled_parts if c.error})
+    out.update({f"compile:{a.name}": a.error for a in self._acts if getattr(a, "error", "")})
     return out
 
   # -- running several trainers together -------------------------------------------------------
