@@ -8,6 +8,7 @@
 #   bash tools/dev/gpu_loop.sh large      # every builder compiled; 640 and 400 agents; the dog-sized learner
 #   bash tools/dev/gpu_loop.sh baseline   # ten dm_control SAC processes; MJX next to our env step
 #                                         # (carry .mjx: the wheels of tools/bench_mjx.py's stack)
+#   bash tools/dev/gpu_loop.sh curves     # the DMC curve grid to 200k steps, in the background
 # .device/6 holds the Warp kernels compiled here ahead of time (`python -m tools.aot_cache --tasks
 # hopper-hop acrobot-swingup humanoid-walk cartpole-swingup --out .device/6`).
 set -u -o pipefail
@@ -58,8 +59,15 @@ baseline)
   run envstep 150 python -m tools.bench --device cuda:0 --skip-dm-control --no-uncaptured \
     --tasks hopper-hop acrobot-swingup --nworlds 1024 8192 --steps 100 --repeats 3 --warmup 3 --out "$OUT/envstep.json"
   ;;
+curves)
+  # The DMC curve grid (hopper-hop and acrobot-swingup, 3 configs x 5 seeds, RR 2) to 200,000 steps
+  # as one background sweep (gpu_job.sh study_bg): the first call starts it, every call (each
+  # right after the last) brings back the rows so far; it dies with the machine.
+  NAME=dmc GRID=docs/study/curves_dmc.toml.in STEPS=200000 TASKS='"hopper-hop", "acrobot-swingup"' \
+    CORUN=2 DEADLINE=${DEADLINE:-565} KILL_MARGIN=15 bash tools/gpu_job.sh study_bg
+  ;;
 *)
-  echo "usage: bash tools/dev/gpu_loop.sh setup|small|large|baseline" >&2
+  echo "usage: bash tools/dev/gpu_loop.sh setup|small|large|baseline|curves" >&2
   exit 2
   ;;
 esac
