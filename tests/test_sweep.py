@@ -600,3 +600,28 @@ def test_corun_worker_reports_a_population_it_cannot_build_and_runs_the_rest(tmp
   assert len(data) > 0 and info["stopped"] == {}
   for d in (good, bad):  # both locks were released
     sweep._DirLock(d / "worker.lock").release()
+
+
+def test_spec_hash_of_earlier_ledgers_still_matches():
+  """Ledgers written before `overlap_updates` and `tf32_matmuls` existed hold these spec hashes
+  (computed by the code of commit 9b25f26): the same specs must hash the same, so those sweeps
+  resume; setting a new option is another spec."""
+  s = sweep.SweepSpec(
+    configs=("none+none+none", "cdq+ln+res"),
+    tasks=("hopper-hop",),
+    seeds=(0, 1),
+    steps=20000,
+    eval_interval=2000,
+  )
+  assert sweep.spec_hash(s) == "3ac8eeeff74b2feb"
+  raw = {"configs": ["none+none+none"], "tasks": ["cartpole-swingup"], "steps": 5000, "eval_interval": 500}
+  s2 = sweep.spec_from_dict({**raw, "loop": {"hidden": [64, 64], "compile_update": True}})
+  assert sweep.spec_hash(s2) == "e6fd308f0cdb8527"
+  for option in ("overlap_updates", "tf32_matmuls"):
+    other = sweep.spec_from_dict({**raw, "loop": {"hidden": [64, 64], "compile_update": True, option: True}})
+    assert sweep.spec_hash(other) != sweep.spec_hash(s2), option
+  # Where the validation worlds live changes no number: not part of the hash.
+  same = sweep.spec_from_dict(
+    {**raw, "loop": {"hidden": [64, 64], "compile_update": True, "shared_val_world": False}}
+  )
+  assert sweep.spec_hash(same) == sweep.spec_hash(s2)

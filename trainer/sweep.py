@@ -326,9 +326,18 @@ def validate(spec: SweepSpec) -> tuple[list[Run], list[str]]:
   return runs, warnings
 
 
+# Loop settings added after ledgers already existed: hashed only when set to something other than
+# their default, so that a ledger written before them still matches its spec and resumes.
+_HASHED_WHEN_SET = {"overlap_updates": False, "tf32_matmuls": False}
+
+
 def settings(spec: SweepSpec) -> dict:
   """What decides a run's results besides its key and population (hashed as the spec hash)."""
-  loop = {k: v for k, v in dataclasses.asdict(spec.loop).items() if k not in _FREE_FIELDS}
+  loop = {
+    k: v
+    for k, v in dataclasses.asdict(spec.loop).items()
+    if k not in _FREE_FIELDS and not (k in _HASHED_WHEN_SET and v == _HASHED_WHEN_SET[k])
+  }
   return {"steps": spec.steps, "eval_interval": spec.eval_interval, "loop": _jsonable(loop)}
 
 
