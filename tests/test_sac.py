@@ -126,7 +126,7 @@ def test_critic_loss_falls_on_toy_problem(name):
 
 def test_failed_compile_falls_back_to_eager(monkeypatch, caplog):
   """A compile that fails (here a backend raising what inductor's Triton codegen raised on an H100
-  in session 6) warns, keeps the reason and runs the update eagerly: bit-identical to eager."""
+  on 2026-12-13) warns, keeps the reason and runs the update eagerly: bit-identical to eager."""
 
   def failing_backend(gm, example_inputs):
     raise ValueError("Scalar 2654435769 is out of range for type int32")

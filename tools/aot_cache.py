@@ -1,11 +1,11 @@
 """Compiles a training run's CUDA kernels ahead of time, on a machine without a GPU.
 
-    python -m tools.aot_cache --tasks mw-reach hopper-hop --arch 90 --out .device/6
+    python -m tools.aot_cache --tasks mw-reach hopper-hop --arch 90 --out DIR
 
 Warp compiles a kernel module the first time it is launched. On a fresh GPU machine MetaWorld's
-modules took 100-220 s per task (2026-12-13, H100), out of a device session of 30 minutes. Warp's
-NVRTC compiler needs no driver, and a module's hash depends on its code and options (block size
-included), not on the device it was built on: a module compiled here for `sm_<arch>` lands in the
+modules took 100-220 s per task (2026-12-13, H100), and a GPU node may have no network to fetch
+a cache from. Warp's NVRTC compiler needs no driver, and a module's hash depends on its code and
+options (block size included), not on the device it was built on: a module compiled here for `sm_<arch>` lands in the
 kernel cache under the name that a GPU's first launch looks for (checked: mujoco_warp's `smooth`
 module compiled here is byte-identical to the one an H100 compiled).
 
@@ -15,8 +15,8 @@ sizes the launches ask for (Warp runs every CPU launch with block size 1). Then 
 compiled for `sm_<arch>` at its default block size and at each recorded one. Kernels that only a
 GPU path creates (a few of mujoco_warp's launch-shape branches) still compile on the GPU.
 
-The new cache entries are packed as `warpcache-new.tar.xz.NN` pieces of 15 MB in `--out`, the
-form `tools/gpu_job.sh` restores before its first run on a machine.
+The new cache entries are packed as `warpcache-new.tar.xz.NN` pieces of 15 MB in `--out`; on the
+GPU node, `cat DIR/warpcache-new.tar.xz.* | xz -d | tar -C ~/.cache -xf -` restores them.
 """
 
 from __future__ import annotations

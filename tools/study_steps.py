@@ -8,8 +8,8 @@ The probe (`tools.train ... | grep ^done`) reports the policy-phase time per ite
 P = 80 hopper population. We assume N co-run populations take 0.5 + 0.5 N times as long per
 round (kernels overlap, the host does not), times 3.5 for the 20 evaluations (each steps the
 worlds 2 T times: the episodes and the overestimation rollouts) and the rest. The 3.5 is
-calibrated on session 6's study (H100, 2026-12-13): 3 populations, 6,000 steps, 125 ms per step
-against a 17.9-ms probe (docs/benchmarks.md). The evaluations' share falls as runs grow, so it is
+calibrated on the first GPU study (H100, 2026-12-13, docs/study/): 3 populations, 6,000 steps,
+125 ms per step against a 17.9-ms probe. The evaluations' share falls as runs grow, so it is
 conservative for longer ones. We keep 150 s for
 building, checkpoints and the way back. Rounded down to 1,000 (so steps / 20 is a whole number
 of env steps); at least 10,000 (the grids' random phase is steps / 5 below 50k) and at most 200,000.

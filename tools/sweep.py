@@ -67,7 +67,7 @@ class Args:
   small kernels overlap); e.g. one per task of the grid. The Ray backend runs one per task."""
   stop_after: float = 0.0
   """Seconds after which running populations checkpoint and stop and no new ones start (0: no
-  limit); the call then exits with code 3 and rerunning it resumes. For time-boxed sessions."""
+  limit); the call then exits with code 3 and rerunning it resumes. For time-limited jobs."""
   max_retries: int = 2
   """Failed attempts (exception or dead worker) a population retries before it is marked failed."""
   threads: int = 1
