@@ -27,9 +27,9 @@
 #   device run, carrying .device/snap: bash .device/snap/tools/gpu_job.sh prep
 # Before that, on the CPU machine (about 5 min for four tasks): compile the run's CUDA kernels that
 # the staged cache lacks (MetaWorld's took 100-220 s per task on the GPU), and carry .device/6
-# with the last staging call (session 6: 2.7 MB, restored in 1 s):
+# with the last staging call (2026-12-13: 2.7 MB, restored in 1 s):
 #   python -m tools.aot_cache --tasks mw-reach hopper-hop acrobot-swingup mw-push --out .device/6
-# (session 8 added dog-run to that pack: `--tasks dog-run --since T`, T the time of the first run, packs
+# (dog-run was added to that pack later: `--tasks dog-run --since T`, T the time of the first run, packs
 # the first run's modules too; 192 module folders, 3.9 MB)
 # A run longer than one machine (tools/carry.py): every `study` call packs its run with the newest
 # checkpoints and brings back the first 4 pieces of 14 MiB; `NAME=... gpu_job.sh fetch` calls bring
@@ -38,7 +38,7 @@
 # On the next machine, after staging, one call per folder K (carrying .device/in/K alone):
 # `mkdir -p /tmp/carry_in && cp .device/in/K/* /tmp/carry_in/`; the next `study` call of NAME
 # unpacks it and resumes. A 14-MiB piece also fits beside each of the first three staging calls'
-# 46 MB (session 8: H200 to H100, 7 pieces in 4 calls); the manifest must come along once.
+# 46 MB (2026-12-13: H200 to H100, 7 pieces in 4 calls); the manifest must come along once.
 cd "$(dirname "$0")/.."; export PYTHONPATH=$PWD:/tmp/site PYTHONUNBUFFERED=1
 F='^Module\|GLFW\|warnings.warn'
 DEADLINE=${DEADLINE:-570}
@@ -53,7 +53,7 @@ want() { [[ -z $PARTS || " $PARTS " == *" $1 "* ]]; }  # PARTS="a b": run only t
 R=$OUT/res; mkdir -p $R  # everything but the cache goes back as one tarball (8 files at most)
 # Kernels compiled on this machine are newer than its first call's mark (set once per machine,
 # after unpack.sh restored the staged cache): EXPORT_CACHE=1 brings them back for the next stage.
-# Kernels a former session exported (warpcache-new.tar.xz.*, kept in .device/6 and carried):
+# Kernels an earlier machine exported (warpcache-new.tar.xz.*, kept in .device/6 and carried):
 # restored once per machine, before the mark, on top of the staged cache.
 # (`python -m tools.aot_cache` builds such pieces on a CPU machine.) Carried as .device/6 or, when
 # the call's 64 MiB are taken, copied to /tmp/stage6 by a staging call of their own.
@@ -93,7 +93,7 @@ if [[ $1 == prep ]]; then
   want learner_dog && part learner_dog 130 python -m tools.bench_learner --device cuda --pops 1 --precisions tf32 \
     --kernels fused legacy compiled --iters 10 --repeats 3 --out $R/learner_dog.json | grep "^|"
   # The simulation issue's last GPU items: the dog profile, dog-trot's overflow stress.
-  # (session 5: the first uncaptured dog build in a process took 134 s on an H100, 7 s on a CPU;
+  # (2026-12-13: the first uncaptured dog build in a process took 134 s on an H100, 7 s on a CPU;
   # the whole profile took 140 s. A SIGTERM prints the Python stack: a cut-short run says where)
   want profile_dog && part profile_dog 170 python -m tools.profile --device cuda:0 --task dog-run --nworld 1024 \
     --steps 3 --repeats 3 --warmup 2 --top 15 --out $R/profile_dog-run.json | tail -30 | tee $R/profile_dog.log
@@ -104,7 +104,7 @@ if [[ $1 == prep ]]; then
   want probe_p80_rr2 && part probe_p80_rr2 45 python -m tools.train --task hopper-hop --configs $C16 --seeds 0 1 2 3 4 \
     --total-steps 2500 --eval-interval 2500 --name p80 $TRAIN | grep "^done" | tee /tmp/probe.txt
   cp /tmp/probe.txt $R/
-  # (30 s was too short in session 5: no "done" line; the build and capture alone take a while)
+  # (30 s was too short: no "done" line; the build and capture alone take a while)
   want probe_p10 && part probe_p10 90 python -m tools.train --task hopper-hop --configs none+none+none \
     --seeds 0 1 2 3 4 5 6 7 8 9 --total-steps 4000 --eval-interval 4000 --name p10 $TRAIN \
     | grep "^done\|Error\|fallback" | tee $R/probe_p10.txt
@@ -119,7 +119,7 @@ fi
 
 if [[ $1 == verify ]]; then
   # The per-world task arrays (Task.keep) on the GPU: a Trainer builds its training, validation
-  # and evaluation worlds from one task object, and session 4's MetaWorld run faulted in its first
+  # and evaluation worlds from one task object, and a MetaWorld run faulted (2026-12-13) in its first
   # step. A short run of two configs x 2 seeds; then the CUDA tests if time is left.
   want mw_train && part mw_train 240 python -m tools.train --task ${VERIFY_TASK:-mw-reach} \
     --configs none+none+none none+sn+none --seeds 0 1 --total-steps 3000 --eval-interval 1500 --name verify \
