@@ -25,9 +25,9 @@ from rliable import library as rly
 from rliable import metrics as rly_metrics
 
 from bitterwarp.tools import report as report_cli
-from bitterwarp.trainer import report, results_schema
+from bitterwarp.trainer.study import report, schema
 
-METRICS = results_schema.METRIC_COLUMNS
+METRICS = schema.METRIC_COLUMNS
 
 
 def _row(task, config, seed, rr, step, ret, success=math.nan, suite=None, **metrics):
@@ -89,17 +89,15 @@ def test_schema_columns_and_docs():
     "actor_grad_norm",
     "run_id",
   ]
-  assert results_schema.SCHEMA.names == names
-  for f in results_schema.SCHEMA:
-    assert f.metadata[b"doc"].decode() == results_schema.doc(f.name) and len(results_schema.doc(f.name)) > 10
-  table = pa.Table.from_pylist(
-    [_row("hopper-hop", "cdq+ln+res", 0, 2, 100, 5.0)], schema=results_schema.SCHEMA
-  )
-  results_schema.check(table.schema)
+  assert schema.SCHEMA.names == names
+  for f in schema.SCHEMA:
+    assert f.metadata[b"doc"].decode() == schema.doc(f.name) and len(schema.doc(f.name)) > 10
+  table = pa.Table.from_pylist([_row("hopper-hop", "cdq+ln+res", 0, 2, 100, 5.0)], schema=schema.SCHEMA)
+  schema.check(table.schema)
   with pytest.raises(ValueError, match="srank"):
-    results_schema.check(table.drop_columns(["srank"]).schema)
+    schema.check(table.drop_columns(["srank"]).schema)
   with pytest.raises(ValueError, match="'task' has type"):
-    results_schema.check(table.set_column(0, "task", pa.array([1])).schema)
+    schema.check(table.set_column(0, "task", pa.array([1])).schema)
 
 
 def test_run_score_is_mean_of_last_ten_points():
@@ -496,7 +494,7 @@ def _render(index: pathlib.Path, shot: pathlib.Path, tmp: pathlib.Path) -> dict:
 def test_report_end_to_end_in_chromium(tmp_path):
   rows = _study_rows(points=11, seeds=3, cdq_effect=-0.1)
   parquet = tmp_path / "results.parquet"
-  pq.write_table(pa.Table.from_pandas(rows, schema=results_schema.SCHEMA, preserve_index=False), parquet)
+  pq.write_table(pa.Table.from_pandas(rows, schema=schema.SCHEMA, preserve_index=False), parquet)
   out = tmp_path / "report"
   index = report_cli.main([str(parquet), "--out", str(out), "--reps", "100", "--title", "synthetic study"])
   assert index == out / "index.html"

@@ -24,8 +24,9 @@ import numpy as np
 import pytest
 
 from bitterwarp.tools import sweep as sweep_cli
-from bitterwarp.trainer import checkpoint, config, results_schema, sweep
+from bitterwarp.trainer import checkpoint, config
 from bitterwarp.trainer import logging as runlog
+from bitterwarp.trainer.study import schema, sweep
 
 SPEC = """
 configs = ["none+none+none", "cdq+ln+res", "top+sn+sam", "gpl+wd+crelu"]
@@ -231,7 +232,7 @@ def test_ledger_settings_clash_and_kill_mid_transaction(tmp_path):
   # A process killed inside a transaction leaves the last committed state.
   code = (
     "import os, signal, sys\n"
-    "from bitterwarp.trainer import sweep\n"
+    "from bitterwarp.trainer.study import sweep\n"
     "led = sweep.Ledger(sys.argv[1])\n"
     "led.start('p0000', 'w')\n"
     "led.conn.execute('BEGIN IMMEDIATE')\n"
@@ -295,8 +296,8 @@ def reference(spec_file, tmp_path_factory):
 
 def test_reference_results_follow_the_schema(reference):
   out, table = reference
-  results_schema.check(table.schema)
-  assert table.schema.names[: len(results_schema.COLUMNS)] == list(results_schema.COLUMNS)
+  schema.check(table.schema)
+  assert table.schema.names[: len(schema.COLUMNS)] == list(schema.COLUMNS)
   assert table.num_rows == N_RUNS * 3  # evaluation points at 160, 320, 480
   assert sorted(set(table["run_id"].to_pylist())) == sorted(
     f"cartpole-swingup/rr1/{c}/seed{s}"
@@ -314,7 +315,7 @@ def test_reference_results_follow_the_schema(reference):
     assert r["dormant_ratio"] == lr["dormant_critic"] and r["srank"] == lr["srank_critic"]
     assert r["return"] == lr["return"] and r["overfitting"] == lr["overfitting"]
   # The report reads the dataset folder.
-  from bitterwarp.trainer import report
+  from bitterwarp.trainer.study import report
 
   df = report.load_results(out / "results")
   assert len(df) == table.num_rows
@@ -625,3 +626,25 @@ def test_spec_hash_of_earlier_ledgers_still_matches():
     {**raw, "loop": {"hidden": [64, 64], "compile_update": True, "shared_val_world": False}}
   )
   assert sweep.spec_hash(same) == sweep.spec_hash(s2)
+
+
+def test_sweep_written_before_the_study_package_resumes(tmp_path):
+  """tests/data/sweep_before_study: a sweep that the code of commit 28d59dd (sweep.py still in
+  trainer/) stopped at env step 8 with a checkpoint. Today's code resumes it from that checkpoint
+  to the end: the ledger, task.json and the checkpoint all still read."""
+  src = Path(__file__).parent / "data" / "sweep_before_study"
+  out = tmp_path / "run"
+  shutil.copytree(src / "run", out)
+  rc = _run(_cmd(src / "spec.toml", out), tmp_path / "log.txt")
+  assert rc == 0, _log_tail(tmp_path / "log.txt")
+  led = _ledger(out)
+  try:
+    assert [r["status"] for r in led.runs()] == ["done", "done"]
+  finally:
+    led.close()
+  attempts = sweep.read_attempts(out / "pops" / "p0000")
+  assert attempts[0]["resumed_from"] is None  # the first attempt, written before the move
+  assert attempts[-1]["resumed_from"] is not None, attempts[-1]  # resumed, not restarted from 0
+  table = sweep.read_results(out)
+  assert table.num_rows == 2 * 4  # 2 runs x evaluation points at 80, 160, 240, 320
+  assert sorted(set(table["env_steps"].to_pylist())) == [80, 160, 240, 320]

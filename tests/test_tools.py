@@ -183,7 +183,7 @@ def test_gpu_job_fills_study_templates_into_valid_specs(template, tmp_path):
   """`tools/gpu_job.sh study`'s placeholder substitution (its own sed line, run here) turns each
   docs/study template into a spec the sweep accepts, with 20 evaluation points and the header
   comment left as written."""
-  from bitterwarp.trainer import sweep
+  from bitterwarp.trainer.study import sweep
 
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   job = open(os.path.join(root, "tools", "gpu_job.sh")).read()

@@ -5,9 +5,10 @@
 Warp compiles a kernel module the first time it is launched. On a fresh GPU machine MetaWorld's
 modules took 100-220 s per task (2026-12-13, H100), and a GPU node may have no network to fetch
 a cache from. Warp's NVRTC compiler needs no driver, and a module's hash depends on its code and
-options (block size included), not on the device it was built on: a module compiled here for `sm_<arch>` lands in the
-kernel cache under the name that a GPU's first launch looks for (checked: mujoco_warp's `smooth`
-module compiled here is byte-identical to the one an H100 compiled).
+options (block size included), not on the device it was built on: a module compiled here for
+`sm_<arch>` lands in the kernel cache under the name that a GPU's first launch looks for
+(checked: mujoco_warp's `smooth` module compiled here is byte-identical to the one an H100
+compiled).
 
 So, per task, a short CPU training run creates every module and `wp.static` specialization that
 the GPU run launches, while a wrapper around `wp.launch` / `wp.launch_tiled` records the block

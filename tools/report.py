@@ -1,6 +1,6 @@
 """Turns the study's Parquet results into a self-contained report folder (index.html + PNG figures).
 
-The aggregation follows Nauman et al. (2024); `bitterwarp.trainer.report` documents every choice:
+The aggregation follows Nauman et al. (2024); `bitterwarp.trainer.study.report` documents every choice:
 a run's score is the mean of its last ten evaluation points, aggregates are IQMs with 95%
 stratified-bootstrap CIs from rliable, MetaWorld is scored by success rate (and, in its own
 figures, by return), and the groups are MetaWorld, DMC without dog and dog. The takeaway table
@@ -21,13 +21,13 @@ from collections.abc import Sequence
 
 import tyro
 
-from bitterwarp.trainer import report
+from bitterwarp.trainer.study import report
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
   results: tyro.conf.Positional[pathlib.Path]
-  """Parquet file or dataset folder of results rows (columns of bitterwarp.trainer.results_schema.SCHEMA)"""
+  """Parquet file or dataset folder of results rows (columns of bitterwarp.trainer.study.schema.SCHEMA)"""
   out: pathlib.Path = pathlib.Path("report")
   """output folder: index.html, fig/*.png, tables/*.csv (created; files of the same name are replaced)"""
   reps: int = 500

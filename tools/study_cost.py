@@ -4,7 +4,7 @@
     python -m tools.study_cost --spec SPEC --data DIR --memory-gb 80 --gpus 8 --nodes 1 4
 
 The study (Nauman et al., 2024) is 80 configurations x 14 tasks x RR 2 and 16 x 10 seeds x 1M env
-steps. The sweep's own planner (`trainer.sweep.pack`) cuts the spec's runs into populations that
+steps. The sweep's own planner (`trainer.study.sweep.pack`) cuts the spec's runs into populations that
 fit one card's memory (a 1M-step replay per agent: about 400 hopper agents on 140 GB, but only
 50-60 dog agents), and each population runs 1M iterations.
 
@@ -137,7 +137,7 @@ def with_borrowed(measured: dict[str, Model]) -> dict[str, Model]:
 
 def main(argv: list[str] | None = None) -> int:
   args = tyro.cli(Args, args=argv)
-  from bitterwarp.trainer import sweep
+  from bitterwarp.trainer.study import sweep
 
   try:
     models, card = load_models(args.data)

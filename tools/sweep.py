@@ -26,9 +26,9 @@ The spec is TOML: the grid keys at the top level, loop settings (TrainConfig fie
 
 Out dir: ledger.sqlite (the ledger), pops/<pop_id>/ (each population's loop run, checkpoints,
 worker log, attempts.jsonl), results/ (one Parquet file per population; the folder is the
-results dataset, `bitterwarp.trainer.results_schema.SCHEMA`). Exit code 0 when every run is done,
+results dataset, `bitterwarp.trainer.study.schema.SCHEMA`). Exit code 0 when every run is done,
 1 when some failed for good, 2 for a spec error, 3 when --stop-after stopped it with runs left.
-See `bitterwarp.trainer.sweep` for the design.
+See `bitterwarp.trainer.study.sweep` for the design.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ from typing import Annotated, Literal
 
 import tyro
 
-from bitterwarp.trainer import sweep
 from bitterwarp.trainer.config import all_config_names
+from bitterwarp.trainer.study import sweep
 
 
 @dataclasses.dataclass(frozen=True)

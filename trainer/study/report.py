@@ -1,6 +1,6 @@
 """The study report: aggregation of the results table, figures and a self-contained HTML page.
 
-Reads the rows of `results_schema.SCHEMA` (one per agent and evaluation point) and aggregates them
+Reads the rows of `schema.SCHEMA` (one per agent and evaluation point) and aggregates them
 as Nauman et al. (2024) do:
 
 - Score of a run: the mean of its last `last` (10) evaluation points, ordered by `env_steps`. A run
@@ -61,8 +61,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from rliable import library as rly
 
-from bitterwarp.trainer import results_schema
 from bitterwarp.trainer.config import CRITIC_CHOICES, NETWORK_CHOICES, PLASTICITY_CHOICES
+from bitterwarp.trainer.study import schema
 
 SLOTS = ("critic", "network", "plasticity")
 SLOT_CHOICES = {"critic": CRITIC_CHOICES, "network": NETWORK_CHOICES, "plasticity": PLASTICITY_CHOICES}
@@ -137,17 +137,17 @@ def is_dog(task: str) -> bool:
 
 
 def load_results(path: str | pathlib.Path) -> pd.DataFrame:
-  """Reads a results Parquet file or dataset folder, checked against `results_schema.SCHEMA`."""
+  """Reads a results Parquet file or dataset folder, checked against `schema.SCHEMA`."""
   table = pq.read_table(path)
-  results_schema.check(table.schema)
-  return table.select(list(results_schema.COLUMNS)).to_pandas()
+  schema.check(table.schema)
+  return table.select(list(schema.COLUMNS)).to_pandas()
 
 
 def run_table(rows: pd.DataFrame, last: int = 10) -> pd.DataFrame:
   """One row per run: its key columns, `n_points`, and the last-`last` means of every value.
 
   Args:
-    rows: results rows (the columns of `results_schema.SCHEMA`).
+    rows: results rows (the columns of `schema.SCHEMA`).
     last: evaluation points averaged at the end of each run (10 in the study).
 
   Returns:
@@ -157,7 +157,7 @@ def run_table(rows: pd.DataFrame, last: int = 10) -> pd.DataFrame:
   Raises:
     ValueError: when a run_id names two different runs, or a run has two run_ids.
   """
-  keys = [c for c in results_schema.KEY_COLUMNS if c != "run_id"]
+  keys = [c for c in schema.KEY_COLUMNS if c != "run_id"]
   names = rows.groupby("run_id")[keys].nunique()
   bad = names.index[(names > 1).any(axis=1)].tolist()
   if bad:
@@ -166,7 +166,7 @@ def run_table(rows: pd.DataFrame, last: int = 10) -> pd.DataFrame:
   dup = ids[ids > 1]
   if len(dup):
     raise ValueError(f"runs with several run_ids (a grid point run twice?): {dup.index.tolist()[:5]}")
-  values = ["return", "success", *results_schema.METRIC_COLUMNS]
+  values = ["return", "success", *schema.METRIC_COLUMNS]
   ordered = rows.sort_values(["run_id", "env_steps"], kind="stable")
   tail = ordered.groupby("run_id", sort=True).tail(last)
   out = rows.groupby("run_id", sort=True)[keys].first()
@@ -510,9 +510,7 @@ def spearman(
   return frame(rho), frame(p), frame(n)
 
 
-def ols(
-  runs: pd.DataFrame, scoring: Scoring, metrics: Sequence[str] = results_schema.METRIC_COLUMNS
-) -> pd.DataFrame:
+def ols(runs: pd.DataFrame, scoring: Scoring, metrics: Sequence[str] = schema.METRIC_COLUMNS) -> pd.DataFrame:
   """OLS of the score on each metric alone (with intercept) over a group's runs.
 
   The regressor is symlog(metric), except for the dormant ratio (raw), as in the study's appendix.

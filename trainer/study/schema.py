@@ -6,8 +6,8 @@ reads them back. A run is one agent of one configuration on one task, replay rat
 rows are its evaluation points, ordered by `env_steps`.
 
     import pyarrow as pa, pyarrow.parquet as pq
-    from bitterwarp.trainer import results_schema
-    table = pa.Table.from_pylist(rows, schema=results_schema.SCHEMA)   # rows: list of dicts
+    from bitterwarp.trainer.study import schema
+    table = pa.Table.from_pylist(rows, schema=schema.SCHEMA)   # rows: list of dicts
     pq.write_table(table, "results.parquet")
 
 Column docs are kept on each field (`SCHEMA.field(name).metadata[b"doc"]`) and in `COLUMNS`.
@@ -120,7 +120,7 @@ def check(schema: pa.Schema) -> None:
   missing = [n for n in COLUMNS if n not in schema.names]
   if missing:
     raise ValueError(
-      f"results lack the columns {missing}; write them with bitterwarp.trainer.results_schema.SCHEMA"
+      f"results lack the columns {missing}; write them with bitterwarp.trainer.study.schema.SCHEMA"
     )
   for name, (typ, _) in COLUMNS.items():
     got = schema.field(name).type

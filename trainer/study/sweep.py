@@ -37,7 +37,7 @@ so only checkpoint resume after a lost task needs `out` on a filesystem shared b
 (elsewhere such a population restarts from its first step on the node that takes it).
 
 Results. `out/results/<pop_id>.parquet`, one file per population, written atomically with its
-SHA-256 in the ledger; the folder is one Parquet dataset with `results_schema.SCHEMA`'s columns
+SHA-256 in the ledger; the folder is one Parquet dataset with `schema.SCHEMA`'s columns
 first (the loop's `dormant_critic`/`srank_critic` become `dormant_ratio`/`srank`; `suite`, the
 config's three parts and `run_id` are added here), then the loop's other row fields (alpha,
 beta, td_train, td_val, ..., stopped, updates, eval_index, agent) and `pop_id`. Wall times are
@@ -75,9 +75,10 @@ import pyarrow.parquet as pq
 import tyro
 
 from bitterwarp import tasks
-from bitterwarp.trainer import config, results_schema
+from bitterwarp.trainer import config
 from bitterwarp.trainer.loop import _RESUME_FREE, TrainConfig
 from bitterwarp.trainer.replay import bytes_per_transition, free_device_bytes
+from bitterwarp.trainer.study import schema
 
 log = logging.getLogger(__name__)
 
@@ -824,7 +825,7 @@ def suite_of(task: str) -> str:
 
 
 def result_table(rows: Sequence[dict], pop_id: str) -> pa.Table:
-  """The loop's rows of one population as results rows: `results_schema.SCHEMA` columns, then extras.
+  """The loop's rows of one population as results rows: `schema.SCHEMA` columns, then extras.
 
   Sorted by (run_id, env_steps). See the module docstring for the mapping.
   """
@@ -840,13 +841,13 @@ def result_table(rows: Sequence[dict], pop_id: str) -> pa.Table:
     out.append(d)
   out.sort(key=lambda d: (d["run_id"], d["env_steps"]))
   raw = pa.Table.from_pylist(out)
-  names = list(results_schema.COLUMNS)
+  names = list(schema.COLUMNS)
   missing = [n for n in names if n not in raw.column_names]
   if missing:
     raise ValueError(f"the loop's rows lack the results columns {missing}")
-  extras = [n for n in raw.column_names if n not in results_schema.COLUMNS]
-  fields = list(results_schema.SCHEMA) + [raw.schema.field(n) for n in extras]
-  cols = [raw[n].cast(results_schema.SCHEMA.field(n).type) for n in names] + [raw[n] for n in extras]
+  extras = [n for n in raw.column_names if n not in schema.COLUMNS]
+  fields = list(schema.SCHEMA) + [raw.schema.field(n) for n in extras]
+  cols = [raw[n].cast(schema.SCHEMA.field(n).type) for n in names] + [raw[n] for n in extras]
   return pa.Table.from_arrays(cols, schema=pa.schema(fields))
 
 
@@ -861,7 +862,7 @@ def read_results(out: str | os.PathLike) -> pa.Table:
   d = Path(out) / RESULTS_DIR
   files = sorted(d.glob("p*.parquet"))
   if not files:
-    return results_schema.SCHEMA.empty_table()
+    return schema.SCHEMA.empty_table()
   table = pa.concat_tables([pq.read_table(f) for f in files], promote_options="default")
   return table.sort_by([("run_id", "ascending"), ("env_steps", "ascending")])
 
@@ -1046,7 +1047,7 @@ def _write_outcome(directory: Path, outcome) -> int:
 
 
 def worker_main(argv: Sequence[str]) -> int:
-  """`python -m bitterwarp.trainer.sweep worker POP_DIR [POP_DIR ...] THREADS PARENT_PID` (local backend).
+  """`python -m bitterwarp.trainer.study.sweep worker POP_DIR [POP_DIR ...] THREADS PARENT_PID` (local).
 
   Each POP_DIR holds a task.json; several are co-run in this process. Each gets result.* files,
   stopped.json (the deadline came first) or error.json. Exit code: 0 when all finished, EXIT_BUSY
@@ -1155,7 +1156,7 @@ class LocalBackend:
     if slot.startswith("cuda:"):
       env["CUDA_VISIBLE_DEVICES"] = slot.removeprefix("cuda:")
     logf = open(bundle[0][2] / "worker.log", "ab")  # noqa: SIM115 (closed when the process is reaped)
-    cmd = [sys.executable, "-m", "bitterwarp.trainer.sweep", "worker", *(str(d) for _, _, d in bundle)]
+    cmd = [sys.executable, "-m", "bitterwarp.trainer.study.sweep", "worker", *(str(d) for _, _, d in bundle)]
     cmd += [str(self.threads), str(os.getpid())]
     proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
     self.procs[slot] = (proc, [pop_id for pop_id, _, _ in bundle], logf)
@@ -1609,5 +1610,6 @@ if __name__ == "__main__":
   if len(sys.argv) >= 2 and sys.argv[1] == "worker":
     sys.exit(worker_main(sys.argv[2:]))
   sys.exit(
-    "usage: python -m bitterwarp.trainer.sweep worker POP_DIR THREADS PARENT_PID (bitterwarp-sweep runs it)"
+    "usage: python -m bitterwarp.trainer.study.sweep worker POP_DIR THREADS PARENT_PID "
+    "(bitterwarp-sweep runs it)"
   )
