@@ -21,6 +21,13 @@ rejection searches, then one `forward` as dm_control ends a reset, and the task'
 kernel). A reset inside the captured step is then a masked copy of qpos, qvel, act, sensordata
 and the observation from the pool: no branch, no pass over other worlds. The next step's first
 `mjw.step` recomputes every derived quantity from the copied state.
+
+Non-finite actions. A NaN or infinite entry of an action is applied as 0 (then clamped to the
+control range like any action), so one agent's broken policy cannot poison the physics of its
+world or, through a shared solver pass, of any other. Each such step is counted per world
+(`nonfinite_actions`, summed in `stats()`). The world changes nothing in `actions` itself: a
+caller that stores the actions it passed (the training loop's replay does) stores the raw,
+non-finite values.
 """
 
 from __future__ import annotations
@@ -110,11 +117,29 @@ def _set_ctrl(
   # Data out:
   ctrl_out: wp.array2d[float],
 ):
+  """ctrl = the action clamped to ctrlrange; a non-finite entry becomes 0 (`World.step`)."""
   worldid, actid = wp.tid()
   a = action_in[worldid, actid]
   if not wp.isfinite(a):
-    a = 0.0  # a non-finite action must not poison the physics; the learner sees it anyway
+    a = 0.0  # a non-finite action must not poison the physics (counted by _count_nonfinite_actions)
   ctrl_out[worldid, actid] = wp.clamp(a, ctrlrange[actid, 0], ctrlrange[actid, 1])
+
+
+@wp.kernel(enable_backward=False)
+def _count_nonfinite_actions(
+  # Data in:
+  action_in: wp.array2d[float],
+  # Data out:
+  nonfinite_actions_out: wp.array[int],
+):
+  """Counts, per world, the steps whose action has a non-finite entry (the step zeroes those)."""
+  worldid = wp.tid()
+  bad = bool(False)
+  for i in range(action_in.shape[1]):
+    if not wp.isfinite(action_in[worldid, i]):
+      bad = True
+  if bad:
+    nonfinite_actions_out[worldid] = nonfinite_actions_out[worldid] + 1
 
 
 @wp.kernel(enable_backward=False)
@@ -337,6 +362,7 @@ class World:
     rng_seed: the seed of each world's random streams                                 (N,)
     actions: the action buffer the captured step reads                                (N, act_dim)
     success: the task's success flag after the step (MetaWorld; 0 for DMC tasks)      (N,)
+    nonfinite_actions: steps since `reset` whose action had a non-finite entry          (N,)
   """
 
   def __init__(
@@ -420,6 +446,7 @@ class World:
       self.actions = wp.zeros((n, int(self.spec.act_dim)), dtype=float)
       self.success = wp.zeros(n, dtype=float)
       self.sticky_overflow = wp.zeros(n, dtype=int)
+      self.nonfinite_actions = wp.zeros(n, dtype=int)
       # counters: [bad-state resets, solver iteration-limit hits, pool reuses]
       self.counters = wp.zeros(3, dtype=int)
       self._sensor_saved = wp.zeros((n, max(mjm.nsensordata, 1)), dtype=float)
@@ -461,15 +488,24 @@ class World:
 
   # -- stepping ------------------------------------------------------------------------------
 
-  def step(self, actions: torch.Tensor | None = None) -> None:
+  def step(self, actions: torch.Tensor | np.ndarray | None = None) -> None:
     """Advances every world by one control step; results land in the output buffers.
 
     Args:
-      actions: (N, nu) actions; copied into `self.actions` unless it is that buffer's view.
-        None steps with whatever `self.actions` holds.
+      actions: (N, act_dim) actions (a tensor, or any array-like torch takes); copied into
+        `self.actions` unless it is that buffer's view. Any other shape is refused (no
+        broadcasting of one action to every world). A non-finite entry is applied as 0 and
+        counted (module docstring). None steps with whatever `self.actions` holds.
     """
     if actions is not None:
       view = self.torch.actions
+      if not isinstance(actions, torch.Tensor):
+        actions = torch.as_tensor(np.asarray(actions, dtype=np.float32))
+      if actions.shape != view.shape:
+        raise ValueError(
+          f"actions must have shape (N, act_dim) = {tuple(view.shape)} for {self.spec.name!r}, "
+          f"got {tuple(actions.shape)}"
+        )
       if actions.data_ptr() != view.data_ptr():
         view.copy_(actions)
     with wp.ScopedDevice(self.device):
@@ -483,6 +519,9 @@ class World:
 
   def _physics(self) -> None:
     m, d = self.m, self.d
+    wp.launch(
+      _count_nonfinite_actions, dim=self.nworld, inputs=[self.actions], outputs=[self.nonfinite_actions]
+    )
     apply_action = getattr(self.task, "apply_action", None)
     if apply_action is not None:
       apply_action(self)  # the task writes ctrl (and mocap) from self.actions
@@ -625,6 +664,7 @@ class World:
       self.episode.fill_(-1)  # _load_initial increments to 0
       self.pool_stale.zero_()
       self.counters.zero_()
+      self.nonfinite_actions.zero_()
       self.sticky_overflow.zero_()
       self.done.zero_()
       self.terminated.zero_()
@@ -653,8 +693,22 @@ class World:
     return self.stats()
 
   def stats(self) -> dict[str, int]:
+    """Counters since the last `reset`, over all worlds.
+
+    Returns:
+      bad_resets: worlds reset because their state went non-finite or exploded.
+      iteration_limit_hits: world steps whose solver hit its iteration limit.
+      pool_reuses: episodes that reused the previous initial state (two resets between syncs).
+      nonfinite_actions: world steps whose action had a non-finite entry, applied as 0 (the
+        per-world counts are `nonfinite_actions`).
+    """
     c = self.counters.numpy()
-    return {"bad_resets": int(c[0]), "iteration_limit_hits": int(c[1]), "pool_reuses": int(c[2])}
+    return {
+      "bad_resets": int(c[0]),
+      "iteration_limit_hits": int(c[1]),
+      "pool_reuses": int(c[2]),
+      "nonfinite_actions": int(self.nonfinite_actions.numpy().sum()),
+    }
 
   def check_overflow(self) -> None:
     """Raises if any world overflowed a contact or constraint buffer since the last check."""
@@ -762,6 +816,7 @@ class World:
       "pool_stale": self.pool_stale,
       "counters": self.counters,
       "sticky_overflow": self.sticky_overflow,
+      "nonfinite_actions": self.nonfinite_actions,
     }
     # The pool side of every reset pair: mocap and the task's episode buffers.
     arrays.update({f"pool_pair_{i}": src for i, (src, _) in enumerate(self._reset_pairs)})
@@ -840,11 +895,14 @@ class World:
       )
       self.restore(ws, np.arange(self.nworld))
       dst = self._resume_arrays()
-      if set(dst) != set(sd["extra"]):
-        raise ValueError(f"checkpoint world buffers {sorted(sd['extra'])} != {sorted(dst)}")
+      extra = dict(sd["extra"])
+      # A checkpoint from before the non-finite action counts: they start again at 0.
+      extra.setdefault("nonfinite_actions", np.zeros(self.nworld, dtype=np.int32))
+      if set(dst) != set(extra):
+        raise ValueError(f"checkpoint world buffers {sorted(extra)} != {sorted(dst)}")
       for k, a in dst.items():
         if a.size:
-          wp.copy(a, wp.array(sd["extra"][k], dtype=a.dtype))
+          wp.copy(a, wp.array(extra[k], dtype=a.dtype))
     self._steps_since_sync = int(sd["steps_since_sync"])
 
   def load_mujoco_states(self, datas: list[mujoco.MjData]) -> None:
@@ -929,3 +987,4 @@ class _TorchViews:
     self.episode = wp.to_torch(world.episode)
     self.actions = wp.to_torch(world.actions)
     self.success = wp.to_torch(world.success)
+    self.nonfinite_actions = wp.to_torch(world.nonfinite_actions)

@@ -130,6 +130,55 @@ def test_non_finite_action_does_not_poison(device):
   assert torch.isfinite(w.torch.obs).all() and not w.torch.bad.any()
 
 
+def test_non_finite_actions_are_counted_per_world_and_applied_as_zero(device):
+  """Each world counts its steps with a non-finite action entry; the step applies them as 0."""
+  w, ref = _world(device), _world(device)
+  dev = w.torch.actions.device
+  assert w.stats()["nonfinite_actions"] == 0
+  for t in range(3):
+    a = _fixed_actions(t, N)
+    clean = a.clone()
+    if t == 0:
+      a[0, 0] = float("nan")
+    if t < 2:
+      a[2, 0] = float("inf") if t == 0 else -float("inf")
+    clean[~torch.isfinite(a)] = 0.0
+    w.step(a.to(dev))
+    ref.step(clean.to(dev))
+    # The world leaves the action buffer as given: the raw values stay visible to the caller.
+    assert torch.equal(w.torch.actions.cpu().isnan(), a.isnan())
+    np.testing.assert_array_equal(w.torch.obs.cpu().numpy(), ref.torch.obs.cpu().numpy())
+  assert w.torch.nonfinite_actions.cpu().tolist() == [1, 0, 2, 0]
+  assert w.stats()["nonfinite_actions"] == 3 and ref.stats()["nonfinite_actions"] == 0
+  assert w.stats()["bad_resets"] == 0
+  # The counts travel with the world's state (checkpoints) and start again at reset.
+  other = _world(device)
+  other.load_state_dict(w.state_dict())
+  assert other.torch.nonfinite_actions.cpu().tolist() == [1, 0, 2, 0]
+  sd = w.state_dict()
+  del sd["extra"]["nonfinite_actions"]  # a checkpoint written before the counts existed
+  other.load_state_dict(sd)
+  assert other.stats()["nonfinite_actions"] == 0
+  w.reset()
+  assert w.stats()["nonfinite_actions"] == 0
+
+
+def test_wrong_action_shape_is_refused_and_array_likes_are_taken(device):
+  w, ref = _world(device), _world(device)
+  with pytest.raises(ValueError, match=r"actions must have shape \(N, act_dim\) = \(4, 1\).*got \(1,\)"):
+    w.step(torch.zeros(1))  # one action for every world is not broadcast
+  with pytest.raises(ValueError, match=r"= \(4, 1\).*got \(1, 4\)"):
+    w.step(np.zeros((1, N), dtype=np.float32))
+  assert (w.torch.steps.cpu() == 0).all()  # nothing was stepped
+  a = _fixed_actions(0, N)
+  w.step(a.tolist())  # a Python list of rows
+  ref.step(a.to(ref.torch.actions.device))
+  np.testing.assert_array_equal(w.torch.obs.cpu().numpy(), ref.torch.obs.cpu().numpy())
+  w.step(a.numpy().astype(np.float64))
+  ref.step(a.to(ref.torch.actions.device))
+  np.testing.assert_array_equal(w.torch.obs.cpu().numpy(), ref.torch.obs.cpu().numpy())
+
+
 def test_overflow_raises_clear_error():
   # hopper with room for one constraint row: the first ground contact overflows.
   w = World(tasks.make("hopper-hop"), 2, device="cpu", seed=0, njmax=1, nconmax=1, sync_every=10)
