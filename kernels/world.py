@@ -23,11 +23,10 @@ and the observation from the pool: no branch, no pass over other worlds. The nex
 `mjw.step` recomputes every derived quantity from the copied state.
 
 Non-finite actions. A NaN or infinite entry of an action is applied as 0 (then clamped to the
-control range like any action), so one agent's broken policy cannot poison the physics of its
-world or, through a shared solver pass, of any other. Each such step is counted per world
-(`nonfinite_actions`, summed in `stats()`). The world changes nothing in `actions` itself: a
-caller that stores the actions it passed (the training loop's replay does) stores the raw,
-non-finite values.
+control range like any action), so a broken policy cannot poison the physics. Each such step is
+counted per world (`nonfinite_actions`, summed in `stats()`). The world changes nothing in
+`actions` itself: a caller that stores the actions it passed (the training loop's replay does)
+stores the raw, non-finite values.
 """
 
 from __future__ import annotations

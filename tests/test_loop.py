@@ -128,6 +128,12 @@ def test_end_to_end_run_logs_finite_metrics_per_eval_point(runs):
   assert not torch.equal(a.population.states[1].rule["beta"], torch.ones(len(SEEDS)))
 
 
+def test_clean_run_counts_no_nonfinite_actions(runs):
+  rows = runs["summary_A"]["rows"]
+  assert rows and all(r["nonfinite_actions"] == 0 for r in rows)
+  assert runs["A"].world.stats()["nonfinite_actions"] == 0
+
+
 def test_resume_is_bit_exact(runs):
   a, c = runs["A"], runs["C"]
   assert c.resumed_from == HALF
@@ -167,6 +173,15 @@ def test_nan_agent_is_stopped_and_neighbours_train_on(runs, caplog):
   # Its rows after the stop are flagged, with NaN metrics and the frozen env steps.
   late = [r for r in summary["rows"] if r["agent"] == 0 and r["eval_index"] == 1]
   assert late[0]["stopped"] and math.isnan(late[0]["return"]) and late[0]["env_steps"] == d.stopped_at[0]
+  # Its NaN actor acted with NaN until the stop: the worlds applied those actions as 0 and counted
+  # them, and its replays hold the raw NaN actions, one transition per counted step.
+  counts = d.nonfinite_actions()
+  assert counts[0] > 0 and (counts[1:] == 0).all()
+  assert late[0]["nonfinite_actions"] == counts[0]
+  assert all(r["nonfinite_actions"] == 0 for r in summary["rows"] if r["agent"] != 0)
+  nan_slots = [int(rp.action.isnan().any(dim=-1).sum(dim=1)[0]) for rp in (d.replay, d.val_replay)]
+  assert sum(nan_slots) == counts[0] and nan_slots[0] > 0
+  assert not d.replay.action[1:].isnan().any() and not d.val_replay.action[1:].isnan().any()
   # Its neighbour in the same stacked group, and the other groups, equal the clean run exactly.
   S = len(SEEDS)
   for g, (st_d, st_a) in enumerate(zip(d.population.states, a.population.states, strict=True)):

@@ -53,6 +53,13 @@ non-finite numbers cannot reach another agent: every op is per agent, and `World
 non-finite actions), so its neighbours train on bit-identically. Every stop is counted, warned
 about and logged.
 
+Non-finite actions. The world applies a non-finite action entry as 0 and counts the step per world
+(`World.nonfinite_actions`); each evaluation row carries the agent's count so far over its
+training and validation worlds (`nonfinite_actions`). The replay stores the action as the policy
+gave it, NaN included, not the zeroed one: only an agent whose actor is already non-finite emits
+one, the health check stops it, and until then its own losses see the fault (its replay is its
+own) instead of training on an action it never chose.
+
 Checkpoints (`trainer.checkpoint`, atomic and checksummed) hold the full state: every group's
 `SACState` (networks, targets, optimizers, SN vectors, temperature, TOP/GPL state, update/reset/
 ReDo counters), both replays (buffers and sample counters), the training and validation worlds
@@ -524,6 +531,15 @@ class Trainer:
     """Env steps of every agent [P] (a stopped agent's count froze when it stopped)."""
     return np.where(self.stopped, self.stopped_at, self.steps_done)
 
+  def nonfinite_actions(self) -> np.ndarray:
+    """Per agent [P]: its world steps (training and validation) whose action the world applied
+    as 0 because an entry was non-finite, since the run started (`World.nonfinite_actions`)."""
+    out = np.zeros(self.P, dtype=np.int64)
+    for side in (self._train, self._val):
+      counts = side.world.torch.nonfinite_actions[side.rows].cpu().numpy()
+      out += counts.reshape(self.P, side.W).sum(axis=1)
+    return out
+
   def _reset_stats(self):
     # In place: the update graph adds into these tensors.
     for sums in self.stat_sums:
@@ -757,6 +773,7 @@ class Trainer:
     values["train_return"] = self.last_train_return
     host = {k: v.detach().float().cpu().numpy() for k, v in values.items()}
     env_steps = self.env_steps()
+    nonfinite = self.nonfinite_actions()
     wall = time.perf_counter() - t0
     new_rows = []
     for p, (c, s) in enumerate(self.agent_list):
@@ -773,6 +790,7 @@ class Trainer:
         "env_steps": int(env_steps[p]),
         "updates": int(self.stopped_updates[p] if stopped else self.n_updates),
         "stopped": stopped,
+        "nonfinite_actions": int(nonfinite[p]),
       }
       for k in sorted(host):
         row[k] = float("nan") if stopped else float(host[k][p])
