@@ -500,12 +500,12 @@ class World:
       view = self.torch.actions
       if not isinstance(actions, torch.Tensor):
         actions = torch.as_tensor(np.asarray(actions, dtype=np.float32))
-      if actions.shape != view.shape:
-        raise ValueError(
-          f"actions must have shape (N, act_dim) = {tuple(view.shape)} for {self.spec.name!r}, "
-          f"got {tuple(actions.shape)}"
-        )
-      if actions.data_ptr() != view.data_ptr():
+      if actions.data_ptr() != view.data_ptr():  # (a view of the buffer is already in place)
+        if actions.shape != view.shape:
+          raise ValueError(
+            f"actions must have shape (N, act_dim) = {tuple(view.shape)} for {self.spec.name!r}, "
+            f"got {tuple(actions.shape)}"
+          )
         view.copy_(actions)
     with wp.ScopedDevice(self.device):
       if self._graph is not None:
