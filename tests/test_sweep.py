@@ -298,6 +298,7 @@ def test_reference_results_follow_the_schema(reference):
   results_schema.check(table.schema)
   assert table.schema.names[: len(results_schema.COLUMNS)] == list(results_schema.COLUMNS)
   assert table.num_rows == N_RUNS * 3  # evaluation points at 160, 320, 480
+  assert table["nonfinite_actions"].to_pylist() == [0] * table.num_rows  # the loop's extra column
   assert sorted(set(table["run_id"].to_pylist())) == sorted(
     f"cartpole-swingup/rr1/{c}/seed{s}"
     for c in ("none+none+none", "cdq+ln+res", "top+sn+sam", "gpl+wd+crelu")
