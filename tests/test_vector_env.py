@@ -95,6 +95,8 @@ def test_numpy_output_equals_torch_output():
       np.testing.assert_array_equal(in_[k], it[k].numpy())
   with pytest.raises(ValueError, match="array must be one of"):
     _env(array="jax")
+  with pytest.raises(ValueError, match="zero-copy NumPy output needs a CPU world"):
+    _env(array="numpy", copy=False, device="cuda")  # refused before any world is built
 
 
 @pytest.mark.parametrize("array", ["torch", "numpy"])
