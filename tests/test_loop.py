@@ -32,7 +32,7 @@ CONFIGS = ("top+sn+sam", "gpl+wd+crelu", "cdq+ln+res")
 SEEDS = (3, 4)
 METRICS = (
   "return", "return_std", "overestimation", "overestimation_plain", "q_states", "mc_soft_return",
-  "mc_return", "td_train", "td_val", "overfitting", "dormant_critic", "srank_critic",
+  "mc_return", "td_train", "td_val", "overfitting", "dormant_ratio", "srank",
   "critic_param_norm", "actor_param_norm", "critic_grad_norm", "actor_grad_norm", "alpha", "beta",
   "train_return",
 )  # fmt: skip
@@ -98,7 +98,7 @@ def test_end_to_end_run_logs_finite_metrics_per_eval_point(runs):
     for m in METRICS:
       assert math.isfinite(r[m]), (r["config"], r["seed"], m, r[m])
     assert r["return"] > 0 and r["mc_return"] > 0 and r["critic_param_norm"] > 0
-    assert 0 <= r["dormant_critic"] <= 1 and 1 <= r["srank_critic"] <= 64  # CReLU: 2 x 32 features
+    assert 0 <= r["dormant_ratio"] <= 1 and 1 <= r["srank"] <= 64  # CReLU: 2 x 32 features
     np.testing.assert_allclose(r["overfitting"], r["td_val"] / r["td_train"], rtol=1e-6)
     np.testing.assert_allclose(r["overestimation"], r["q_states"] - r["mc_soft_return"], rtol=1e-5, atol=1e-5)
   # Updates: (N - random_steps) x RR per agent.

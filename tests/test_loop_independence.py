@@ -123,7 +123,7 @@ def test_stacked_configs_equal_one_group_per_config(tmp_path):
   rows_s, rows_a = sorted(stacked.rows, key=key), sorted(apart.rows, key=key)
   assert len(rows_s) == len(rows_a) == 6 * 2 * 2
   for rs, ra in zip(rows_s, rows_a, strict=True):
-    for k in ("return", "env_steps", "updates", "critic_loss", "mc_return", "q_states", "dormant_critic"):
+    for k in ("return", "env_steps", "updates", "critic_loss", "mc_return", "q_states", "dormant_ratio"):
       if k in rs:
         assert rs[k] == ra[k] or (rs[k] != rs[k] and ra[k] != ra[k]), (key(rs), k, rs[k], ra[k])
     # The soft return adds the log-probs of a few rollout actions per agent. torch's vectorized

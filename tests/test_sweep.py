@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from bitterwarp.tools import sweep as sweep_cli
@@ -306,13 +307,14 @@ def test_reference_results_follow_the_schema(reference):
   rows = table.to_pylist()
   assert {r["suite"] for r in rows} == {"dmc"} and all(np.isnan(r["success"]) for r in rows)
   assert all(r["config"] == f"{r['critic']}+{r['network']}+{r['plasticity']}" for r in rows)
-  # The loop's own rows, renamed: dormant_critic -> dormant_ratio, srank_critic -> srank.
-  loop_rows = runlog.read_parquet(out / "pops" / "p0000" / "run" / runlog.PARQUET_NAME)
+  # The loop's own rows (a train run's metrics.parquet) have the same schema and values.
+  loop_table = pq.read_table(out / "pops" / "p0000" / "run" / runlog.PARQUET_NAME)
+  assert loop_table.schema.names[: len(results_schema.COLUMNS)] == list(results_schema.COLUMNS)
   by_key = {(r["config"], r["seed"], r["env_steps"]): r for r in rows}
-  for lr in loop_rows:
+  for lr in loop_table.to_pylist():
     r = by_key[(lr["config"], lr["seed"], lr["env_steps"])]
-    assert r["dormant_ratio"] == lr["dormant_critic"] and r["srank"] == lr["srank_critic"]
-    assert r["return"] == lr["return"] and r["overfitting"] == lr["overfitting"]
+    same = [k for k in results_schema.COLUMNS if r[k] == lr[k] or (r[k] != r[k] and lr[k] != lr[k])]
+    assert same == list(results_schema.COLUMNS), lr["run_id"]
   # The report reads the dataset folder.
   from bitterwarp.trainer import report
 

@@ -1,6 +1,7 @@
 """Run outputs: a Parquet file of every evaluation point, TensorBoard scalars.
 
-`metrics.parquet` holds one row per (agent, evaluation point), rewritten whole (temp file + rename)
+`metrics.parquet` holds one row per (agent, evaluation point), in the results schema
+(`trainer/results_schema.py`: the same columns as a sweep's results), rewritten whole (temp file + rename)
 at every evaluation point, so a reader never sees a partial file and a resumed run, which restores
 the rows from its checkpoint, rewrites exactly what the straight run would have. TensorBoard
 event files go to `tb/`; a resumed run opens its writer with `purge_step` at the resumed step, so
@@ -12,18 +13,20 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import pyarrow as pa
 import pyarrow.parquet as pq
+
+from bitterwarp.trainer import results_schema
 
 PARQUET_NAME = "metrics.parquet"
 
 
 def write_parquet(path: str | os.PathLike, rows: list[dict]) -> None:
-  """Writes rows (dicts with the same keys) atomically as one Parquet table."""
+  """Writes results rows (dicts with the same keys) atomically as one Parquet table, with the
+  columns of `results_schema.SCHEMA` first (`results_schema.table`)."""
   path = Path(path)
   tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
   try:
-    pq.write_table(pa.Table.from_pylist(rows), tmp)
+    pq.write_table(results_schema.table(rows), tmp)
     os.replace(tmp, path)
   except BaseException:
     tmp.unlink(missing_ok=True)

@@ -73,12 +73,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import torch
 import warp as wp
 
 from bitterwarp import tasks
 from bitterwarp.kernels.world import World
-from bitterwarp.trainer import checkpoint, config, graphs, metrics
+from bitterwarp.trainer import checkpoint, config, graphs, metrics, results_schema
 from bitterwarp.trainer import logging as runlog
 from bitterwarp.trainer.replay import Replay
 from bitterwarp.trainer.sac import Population
@@ -318,6 +319,14 @@ class TrainConfig:
 _CONFIG_DEFAULTS = {
   f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING
 }
+
+
+def _upgrade_rows(rows: list[dict]) -> list[dict]:
+  """Rows of a checkpoint in the results schema: those of older code get its names and columns."""
+  rows = [dict(r) for r in rows]
+  if rows and ("run_id" not in rows[0] or any(k in rows[0] for k in results_schema.RENAMED)):
+    return results_schema.upgrade(pa.Table.from_pylist(rows)).to_pylist()
+  return rows
 
 
 def _as_tuple(x):
@@ -765,6 +774,7 @@ class Trainer:
         "task": cfg.task,
         "suite": self.evaluator.suite,
         "config": c,
+        **results_schema.run_columns(cfg.task, c, cfg.replay_ratio, s),
         "seed": int(s),
         "agent": p,
         "replay_ratio": cfg.replay_ratio,
@@ -776,6 +786,8 @@ class Trainer:
       }
       for k in sorted(host):
         row[k] = float("nan") if stopped else float(host[k][p])
+      for k in results_schema.OPTIONAL_COLUMNS:  # overest_states = 0 measures no overestimation
+        row.setdefault(k, float("nan"))
       row["eval_seconds"] = wall
       new_rows.append(row)
     self.rows.extend(new_rows)
@@ -871,7 +883,7 @@ class Trainer:
     e = sd["episodes"]
     for k in ("ep_ret", "val_ep_ret", "last_train_return", "train_episodes"):
       getattr(self, k).copy_(e[k])
-    self.rows = [dict(r) for r in sd["rows"]]
+    self.rows = _upgrade_rows(sd["rows"])
     self._iter_t.fill_(self.iteration)
     torch.set_rng_state(sd["torch_rng"])
     self._t_log, self._it_log, self._upd_log = time.perf_counter(), self.iteration, self.n_updates
@@ -918,6 +930,10 @@ class Trainer:
       "task",
       "suite",
       "config",
+      "critic",
+      "network",
+      "plasticity",
+      "run_id",
       "seed",
       "agent",
       "replay_ratio",

@@ -32,10 +32,10 @@ Definitions (what each logged column is):
   (`kernels.metrics.td_error_mean`) of both online critics against the update's own target
   (target critics, the agent's beta, entropy term; a' ~ pi(s')) on `metric_batch` transitions of
   the validation replay and of the training replay. The ratio is `overfitting`.
-- `dormant_critic`: Sokar et al.'s tau-dormant fraction of all hidden units of both online
+- `dormant_ratio`: Sokar et al.'s tau-dormant fraction of all hidden units of both online
   critics (`kernels.metrics.dormant_ratio`, tau = `trainer.config.DORMANT_TAU` = 0.025) on the
   training batch's (s, a); under CReLU the 2H concatenated outputs are the units.
-- `srank_critic`: Kumar et al.'s srank (delta = 0.01) of the last hidden layer's features
+- `srank`: Kumar et al.'s srank (delta = 0.01) of the last hidden layer's features
   ([batch, width]) of each critic, averaged over the pair.
 - `critic_param_norm`, `actor_param_norm`: L2 norm over all parameters of the agent's critic pair
   (LayerNorm gains included) and of its actor (`kernels.metrics.l2_norm`).
@@ -143,8 +143,8 @@ def learner_metrics(learner, state, train_batch, val_batch, counter: int) -> dic
   # Dormant units of both critics' hidden layers, and srank of the last one (per critic [2P]).
   feats = [_finite_or_zero(f) for f in learner.critic_features(state, obs, act)]
   ratio, _ = km.dormant_ratio(feats, tau=DORMANT_TAU)
-  out["dormant_critic"] = ratio.view(P, 2).mean(dim=1)
-  out["srank_critic"] = km.srank(feats[-1]).to(torch.float32).view(P, 2).mean(dim=1)
+  out["dormant_ratio"] = ratio.view(P, 2).mean(dim=1)
+  out["srank"] = km.srank(feats[-1]).to(torch.float32).view(P, 2).mean(dim=1)
   out["alpha"] = alpha
   out["beta"] = beta.detach().clone()
   return out

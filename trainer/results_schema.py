@@ -1,9 +1,11 @@
 """The results table: one row per (agent, evaluation point), as the loop writes it to Parquet.
 
-This module is the single place that defines the columns. The training loop writes rows with
-`SCHEMA`, the sweep appends them to one Parquet dataset, and the report (`trainer/report.py`)
-reads them back. A run is one agent of one configuration on one task, replay ratio and seed; its
-rows are its evaluation points, ordered by `env_steps`.
+This module is the single place that defines the columns. The training loop writes its rows
+(`metrics.parquet`) with every column of `SCHEMA` under its final name (`table`), the sweep
+gathers the same rows into one Parquet dataset, and the report (`trainer/report.py`) reads either
+back (`upgrade` turns files written by older code, with the names in `RENAMED` and without the
+config parts or `run_id`, into this schema). A run is one agent of one configuration on one task,
+replay ratio and seed; its rows are its evaluation points, ordered by `env_steps`.
 
     import pyarrow as pa, pyarrow.parquet as pq
     from bitterwarp.trainer import results_schema
@@ -55,12 +57,12 @@ COLUMNS: dict[str, tuple[pa.DataType, str]] = {
   "dormant_ratio": (
     pa.float64(),
     "Fraction of tau-dormant hidden units of both online critics (Sokar et al. 2023), in 0..1; "
-    "trainer/metrics.py's `dormant_critic`.",
+    "trainer/metrics.py's `dormant_ratio`.",
   ),
   "srank": (
     pa.float64(),
     "srank_delta (delta = 0.01, Kumar et al. 2021) of the last hidden layer's features of each critic, "
-    "averaged over the pair; trainer/metrics.py's `srank_critic`.",
+    "averaged over the pair; trainer/metrics.py's `srank`.",
   ),
   "critic_param_norm": (
     pa.float64(),
@@ -77,7 +79,8 @@ COLUMNS: dict[str, tuple[pa.DataType, str]] = {
   ),
   "run_id": (
     pa.string(),
-    "Identifier of the run, unique per (task, config, replay_ratio, seed), e.g. the sweep ledger's key.",
+    "Identifier of the run, unique per (task, config, replay_ratio, seed): `run_id()`, "
+    "'<task>/rr<RR>/<config>/seed<seed>' (the sweep ledger's key too).",
   ),
 }
 
@@ -105,6 +108,71 @@ METRIC_COLUMNS = (
   "actor_grad_norm",
 )
 SUITES = ("dmc", "metaworld")
+# Metric columns as older code wrote them (the loop's `metrics.parquet` before it logged the final
+# names): old name -> name in `SCHEMA`. `upgrade` applies it.
+RENAMED = {"dormant_critic": "dormant_ratio", "srank_critic": "srank"}
+# Metric columns a run may not measure (overest_states = 0): NaN when absent.
+OPTIONAL_COLUMNS = ("success", "overestimation", "overestimation_plain")
+
+
+def run_id(task: str, replay_ratio: int, config: str, seed: int) -> str:
+  """The `run_id` of a run: '<task>/rr<RR>/<config>/seed<seed>'."""
+  return f"{task}/rr{int(replay_ratio)}/{config}/seed{int(seed)}"
+
+
+def run_columns(task: str, config: str, replay_ratio: int, seed: int) -> dict[str, str]:
+  """The columns derived from a run's name: the three parts of `config` and `run_id`."""
+  parts = config.split("+")
+  if len(parts) != 3:
+    raise ValueError(f"config {config!r} is not of the form critic+network+plasticity")
+  critic, network, plasticity = parts
+  return {
+    "critic": critic,
+    "network": network,
+    "plasticity": plasticity,
+    "run_id": run_id(task, replay_ratio, config, seed),
+  }
+
+
+def table(rows: list[dict]) -> pa.Table:
+  """Rows (dicts) as a results table: the columns of `SCHEMA` first, cast to its types, then the
+  rows' other fields in the order of the first row.
+
+  Raises:
+    ValueError: if the rows lack a column of `SCHEMA`.
+  """
+  raw = pa.Table.from_pylist(rows)
+  missing = [n for n in COLUMNS if n not in raw.column_names]
+  if missing:
+    raise ValueError(f"the rows lack the results columns {missing}")
+  extras = [n for n in raw.column_names if n not in COLUMNS]
+  fields = list(SCHEMA) + [raw.schema.field(n) for n in extras]
+  cols = [raw[n].cast(SCHEMA.field(n).type) for n in COLUMNS] + [raw[n] for n in extras]
+  return pa.Table.from_arrays(cols, schema=pa.schema(fields))
+
+
+def upgrade(t: pa.Table) -> pa.Table:
+  """Results written by any version of bitterwarp, in this schema (extra columns kept).
+
+  Renames the columns in `RENAMED`, adds NaN `OPTIONAL_COLUMNS` and, where absent, the config parts
+  and `run_id` (from task, config, replay_ratio and seed). Tables already in the schema come back
+  unchanged. A table that still lacks a column fails `check` afterwards.
+  """
+  for old, new in RENAMED.items():
+    if old in t.column_names and new not in t.column_names:
+      t = t.rename_columns([new if n == old else n for n in t.column_names])
+  for name in OPTIONAL_COLUMNS:
+    if name not in t.column_names:
+      t = t.append_column(pa.field(name, pa.float64()), pa.array([float("nan")] * len(t), pa.float64()))
+  derived = ("critic", "network", "plasticity", "run_id")
+  need = ("task", "config", "replay_ratio", "seed")
+  if any(n not in t.column_names for n in derived) and all(n in t.column_names for n in need):
+    keys = zip(*(t[n].to_pylist() for n in need), strict=True)
+    cols = [run_columns(task, c, rr, s) for task, c, rr, s in keys]
+    for name in derived:
+      if name not in t.column_names:
+        t = t.append_column(pa.field(name, pa.string()), pa.array([c[name] for c in cols], pa.string()))
+  return t
 
 
 def doc(name: str) -> str:

@@ -38,9 +38,9 @@ so only checkpoint resume after a lost task needs `out` on a filesystem shared b
 
 Results. `out/results/<pop_id>.parquet`, one file per population, written atomically with its
 SHA-256 in the ledger; the folder is one Parquet dataset with `results_schema.SCHEMA`'s columns
-first (the loop's `dormant_critic`/`srank_critic` become `dormant_ratio`/`srank`; `suite`, the
-config's three parts and `run_id` are added here), then the loop's other row fields (alpha,
-beta, td_train, td_val, ..., stopped, updates, eval_index, agent) and `pop_id`. Wall times are
+first (the loop's rows already carry them, under the same names as a `bitterwarp-train` run's
+`metrics.parquet`), then the loop's other row fields (alpha, beta, td_train, td_val, ..., stopped,
+updates, eval_index, agent) and `pop_id`. Wall times are
 dropped, so a result file is a pure function of the spec and the population: bit-equal on the CPU
 whether or not the sweep was interrupted.
 """
@@ -56,7 +56,6 @@ import inspect
 import io
 import json
 import logging
-import math
 import os
 import signal
 import socket
@@ -93,8 +92,6 @@ _GRID_FIELDS = ("task", "configs", "seeds", "replay_ratio", "total_steps", "eval
 _OWNED_FIELDS = ("name", "out_dir", "progress")
 # Loop settings that do not change a run's results (the loop's own list, minus what the sweep owns).
 _FREE_FIELDS = tuple(f for f in _RESUME_FREE if f not in _OWNED_FIELDS)
-_RENAME = {"dormant_critic": "dormant_ratio", "srank_critic": "srank"}
-_OPTIONAL_METRICS = ("overestimation", "overestimation_plain")  # NaN when not measured
 _DROP = ("eval_seconds",)  # wall time: results must be reproducible
 
 
@@ -186,7 +183,7 @@ class Run:
 
   @property
   def run_id(self) -> str:
-    return f"{self.task}/rr{self.replay_ratio}/{self.config}/seed{self.seed}"
+    return results_schema.run_id(self.task, self.replay_ratio, self.config, self.seed)
 
 
 def load_spec(path: str | os.PathLike) -> SweepSpec:
@@ -818,36 +815,14 @@ def pop_dir(out: str | os.PathLike, pop_id: str) -> Path:
 # ---------------------------------------------------------------------------------------------
 
 
-def suite_of(task: str) -> str:
-  """'metaworld' for the MetaWorld tasks (registered as mw-<name>), else 'dmc'."""
-  return "metaworld" if task.startswith("mw-") else "dmc"
-
-
 def result_table(rows: Sequence[dict], pop_id: str) -> pa.Table:
   """The loop's rows of one population as results rows: `results_schema.SCHEMA` columns, then extras.
 
   Sorted by (run_id, env_steps). See the module docstring for the mapping.
   """
-  out = []
-  for r in rows:
-    d = {_RENAME.get(k, k): v for k, v in r.items() if k not in _DROP}
-    c, n, p = r["config"].split("+")
-    run = Run(r["task"], r["config"], int(r["replay_ratio"]), int(r["seed"]))
-    d.update(suite=suite_of(r["task"]), critic=c, network=n, plasticity=p, run_id=run.run_id, pop_id=pop_id)
-    d.setdefault("success", math.nan)
-    for k in _OPTIONAL_METRICS:  # runs with overest_states = 0 measure none
-      d.setdefault(k, math.nan)
-    out.append(d)
+  out = [{**{k: v for k, v in r.items() if k not in _DROP}, "pop_id": pop_id} for r in rows]
   out.sort(key=lambda d: (d["run_id"], d["env_steps"]))
-  raw = pa.Table.from_pylist(out)
-  names = list(results_schema.COLUMNS)
-  missing = [n for n in names if n not in raw.column_names]
-  if missing:
-    raise ValueError(f"the loop's rows lack the results columns {missing}")
-  extras = [n for n in raw.column_names if n not in results_schema.COLUMNS]
-  fields = list(results_schema.SCHEMA) + [raw.schema.field(n) for n in extras]
-  cols = [raw[n].cast(results_schema.SCHEMA.field(n).type) for n in names] + [raw[n] for n in extras]
-  return pa.Table.from_arrays(cols, schema=pa.schema(fields))
+  return results_schema.table(out)
 
 
 def _table_bytes(table: pa.Table) -> bytes:
