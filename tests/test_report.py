@@ -17,6 +17,7 @@ import urllib.request
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 import scipy.stats
@@ -498,15 +499,19 @@ def test_report_end_to_end_in_chromium(tmp_path):
   parquet = tmp_path / "results.parquet"
   pq.write_table(pa.Table.from_pandas(rows, schema=results_schema.SCHEMA, preserve_index=False), parquet)
   out = tmp_path / "report"
-  index = report_cli.main([str(parquet), "--out", str(out), "--reps", "100", "--title", "synthetic study"])
-  assert index == out / "index.html"
+  assert (
+    report_cli.main([str(parquet), "--out", str(out), "--reps", "100", "--title", "synthetic study"]) == 0
+  )
+  index = out / "index.html"
   text = index.read_text()
   # Offline: no resource from outside the folder; every image a PNG of the folder.
   assert not re.search(r"""(src|href)=["']?(https?:)?//""", text)
   srcs = re.findall(r'<img src="([^"]+)"', text)
   pngs = sorted(p.relative_to(out).as_posix() for p in (out / "fig").glob("*.png"))
-  assert sorted(srcs) == pngs and len(pngs) == 4 * 2 * 5 + 1  # 4 scorings x 2 RRs x 5 kinds + Spearman
+  # 4 scorings x 2 RRs x 5 kinds + Spearman, and the learning curves: 5 tasks x 2 RRs, + success on 2.
+  assert sorted(srcs) == pngs and len(pngs) == 4 * 2 * 5 + 1 + 5 * 2 + 2 * 2
   for needle in (
+    "Learning curves",
     "Takeaways",
     "replicates",
     "First order",
@@ -534,30 +539,113 @@ def test_report_end_to_end_in_chromium(tmp_path):
   assert seen["height"] > 3000  # the whole page laid out, figures included
 
 
-def test_learning_curves_summary_and_figures(tmp_path):
-  """tools.curves: per-seed last-10 scores and final returns, averaged over seeds, by hand."""
-  import pyarrow as pa
-  import pyarrow.parquet as pq
-
-  from bitterwarp.tools import curves
-
+def _curve_rows():
+  """3 seeds x 12 points on hopper-hop and mw-reach: return = seed + k, success = k / 11 on MetaWorld."""
   rows = []
   for seed in (0, 1, 2):
-    for k in range(12):  # 12 evaluation points; return = seed + k, success = k / 11 on mw only
-      for task, succ in (("hopper-hop", float("nan")), ("mw-reach", k / 11)):
-        rows.append({"task": task, "config": "none+none+none", "replay_ratio": 2, "seed": seed,
-                     "env_steps": 1000 * (k + 1), "return": float(seed + k), "success": succ})  # fmt: skip
-  path = tmp_path / "rows.parquet"
-  pq.write_table(pa.Table.from_pylist(rows), path)
-  pq.write_table(pa.Table.from_pylist(rows[:5]), tmp_path / "dup.parquet")  # duplicates count once
-  s = curves.main([str(path), str(tmp_path / "dup.parquet"), "--out", str(tmp_path / "out")])
+    for k in range(12):
+      for task, succ in (("hopper-hop", math.nan), ("mw-reach", k / 11)):
+        suite = "metaworld" if task.startswith("mw-") else "dmc"
+        run_id = results_schema.run_id(task, 2, "none+none+none", seed)
+        row = _row(task, "none+none+none", seed, 2, 1000 * (k + 1), seed + k, succ, suite)
+        rows.append({**row, "run_id": run_id})
+  return pd.DataFrame(rows)
+
+
+def test_learning_curves_summary_by_hand():
+  """Per-seed last-10 scores and final returns, averaged over seeds; the band is 1.96 SE over seeds."""
+  from bitterwarp.trainer import curves
+
+  rows = _curve_rows()
+  s = curves.summary(rows, last=10)
   hop = s[s["task"] == "hopper-hop"].iloc[0]
   assert hop["seeds"] == 3 and hop["last_step"] == 12_000
   assert hop["final_return"] == pytest.approx(np.mean([11, 12, 13]))
   assert hop["score"] == pytest.approx(np.mean([np.mean(np.arange(2, 12) + s_) for s_ in range(3)]))
+  assert hop["score_std"] == pytest.approx(np.std([0, 1, 2]))
   mw = s[s["task"] == "mw-reach"].iloc[0]
   assert mw["success_score"] == pytest.approx(np.mean(np.arange(2, 12) / 11))
   assert np.isnan(hop["success_score"])
-  for name in ("hopper-hop_rr2_return.png", "mw-reach_rr2_return.png", "mw-reach_rr2_success.png"):
-    assert (tmp_path / "out" / name).stat().st_size > 1000
-  assert "| mw-reach | 2 | none+none+none | 3 | 12,000 |" in (tmp_path / "out" / "curves.md").read_text()
+  c = curves.curve(rows, "return")
+  first = c[(c["task"] == "hopper-hop") & (c["env_steps"] == 1000)].iloc[0]
+  assert first["mean"] == pytest.approx(1.0) and first["count"] == 3
+  assert first["sem"] == pytest.approx(np.std([0, 1, 2], ddof=1) / np.sqrt(3))
+  # More configurations than a figure shows: the best by score, and SAC.
+  table = pd.DataFrame(
+    {"config": [f"c{i}" for i in range(10)] + ["none+none+none"], "score": [*range(10), -1]}
+  )
+  assert curves.shown_configs(table, "none+none+none", k=3) == ["c9", "c8", "c7", "none+none+none"]
+
+
+def test_curves_alias_writes_figures_and_table(tmp_path, capsys):
+  """bitterwarp-curves: the report's curves alone, from overlapping inputs (duplicates count once)."""
+  from bitterwarp.tools import curves as curves_cli
+
+  rows = _curve_rows()
+  path = tmp_path / "rows.parquet"
+  pq.write_table(pa.Table.from_pandas(rows, schema=results_schema.SCHEMA, preserve_index=False), path)
+  pq.write_table(
+    pa.Table.from_pandas(rows[:5], schema=results_schema.SCHEMA, preserve_index=False),
+    tmp_path / "dup.parquet",
+  )
+  assert curves_cli.main([str(path), str(tmp_path / "dup.parquet"), "--out", str(tmp_path / "out")]) == 0
+  for name in ("hopper-hop_rr2_return", "mw-reach_rr2_return", "mw-reach_rr2_success"):
+    assert (tmp_path / "out" / f"curves_{name}.png").stat().st_size > 1000
+  table = (tmp_path / "out" / "curves.md").read_text()
+  assert "| mw-reach | 2 | none+none+none | 3 | 12,000 | 12.0 ± 0.8 |" in table
+  assert "| mw-reach | 2 | none+none+none | 3 | 12,000 |" in capsys.readouterr().out
+
+
+def _old_train_rows(rows: pd.DataFrame) -> pa.Table:
+  """`rows` as bitterwarp-train wrote them before the results schema was its own: the loop's names
+  for the dormant ratio and srank, no config parts or run_id, no overestimation columns."""
+  old = rows.drop(
+    columns=["critic", "network", "plasticity", "run_id", "overestimation", "overestimation_plain"]
+  )
+  old = old.rename(columns={"dormant_ratio": "dormant_critic", "srank": "srank_critic"})
+  return pa.Table.from_pandas(old.assign(agent=0, stopped=False), preserve_index=False)
+
+
+def test_results_of_older_code_still_load(tmp_path):
+  """An old train run's metrics.parquet (old names, fewer columns) reads as the schema says."""
+  rows = _curve_rows()
+  run = tmp_path / "old-run"
+  run.mkdir()
+  pq.write_table(_old_train_rows(rows), run / results_schema.RUN_FILE)
+  with pytest.raises(ValueError, match="lack the columns"):
+    results_schema.check(pq.read_table(run / results_schema.RUN_FILE).schema)
+  got = report.load_results(run)
+  assert list(got.columns) == list(results_schema.COLUMNS)
+  want = rows.sort_values(["run_id", "env_steps"]).reset_index(drop=True)
+  want[["overestimation", "overestimation_plain"]] = np.nan
+  pd.testing.assert_frame_equal(got, want, check_dtype=False)
+  # Old and new files of the same run: each evaluation point once, the later input's row.
+  new = tmp_path / "new.parquet"
+  pq.write_table(pa.Table.from_pandas(rows.assign(**{"return": -1.0}), schema=results_schema.SCHEMA), new)
+  both = report.load_results([run, new])
+  assert len(both) == len(rows) and (both["return"] == -1.0).all()
+
+
+def test_results_inputs_and_bad_inputs(tmp_path):
+  """A train run's folder or file, a sweep's folder (results and populations in progress), several."""
+  rows = _curve_rows()
+  table = pa.Table.from_pandas(rows, schema=results_schema.SCHEMA, preserve_index=False)
+  sweep = tmp_path / "sweep"
+  (sweep / "results").mkdir(parents=True)
+  (sweep / "pops" / "p0001" / "run").mkdir(parents=True)
+  hop = pc.equal(table["task"], "hopper-hop")
+  pq.write_table(table.filter(hop), sweep / "results" / "p0000.parquet")
+  pq.write_table(
+    _old_train_rows(rows[rows["task"] == "mw-reach"]), sweep / "pops" / "p0001" / "run" / "metrics.parquet"
+  )
+  assert len(report.load_results(sweep)) == len(rows)
+  assert len(report.load_results([sweep / "results", sweep / "pops"])) == len(rows)
+  assert len(report.load_results(sweep / "results" / "p0000.parquet")) == len(rows) // 2
+  with pytest.raises(FileNotFoundError, match="does not exist"):
+    report.load_results(tmp_path / "nothing")
+  (tmp_path / "empty").mkdir()
+  with pytest.raises(FileNotFoundError, match="pass a train run"):
+    report.load_results(tmp_path / "empty")
+  pq.write_table(pa.table({"task": ["hopper-hop"]}), tmp_path / "bad.parquet")
+  with pytest.raises(ValueError, match="bad.parquet: results lack the columns"):
+    report.load_results(tmp_path / "bad.parquet")

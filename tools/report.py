@@ -1,4 +1,4 @@
-"""Turns the study's Parquet results into a self-contained report folder (index.html + PNG figures).
+"""Turns results into a self-contained report folder (index.html, PNG figures): train runs or sweeps.
 
 The aggregation follows Nauman et al. (2024); `bitterwarp.trainer.report` documents every choice:
 a run's score is the mean of its last ten evaluation points, aggregates are IQMs with 95%
@@ -6,8 +6,12 @@ stratified-bootstrap CIs from rliable, MetaWorld is scored by success rate (and,
 figures, by return), and the groups are MetaWorld, DMC without dog and dog. The takeaway table
 decides each headline claim of the study as "replicates", "does not" or "not enough data".
 
-    bitterwarp-report results.parquet --out report/
-    python -m tools.report out/sweep/results --out docs/study --reps 500
+    bitterwarp-report runs/demo                         # a train run (its folder or metrics.parquet)
+    bitterwarp-report runs/study --out docs/study       # a sweep's folder (finished and running populations)
+    bitterwarp-report runs/a runs/b/metrics.parquet     # several of either: one report over all rows
+
+The report starts with the learning curves (per task and replay ratio, a curve per configuration
+with its seeds' band); the study's aggregates follow for runs with at least `--last` points.
 
 The folder opens offline: `index.html` loads only its own `fig/*.png`; `tables/*.csv` hold the
 numbers behind every figure.
@@ -26,8 +30,8 @@ from bitterwarp.trainer import report
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-  results: tyro.conf.Positional[pathlib.Path]
-  """Parquet file or dataset folder of results rows (columns of bitterwarp.trainer.results_schema.SCHEMA)"""
+  results: tyro.conf.Positional[tuple[pathlib.Path, ...]]
+  """train run folders or their metrics.parquet, sweep folders, or Parquet files of results rows"""
   out: pathlib.Path = pathlib.Path("report")
   """output folder: index.html, fig/*.png, tables/*.csv (created; files of the same name are replaced)"""
   reps: int = 500
@@ -46,17 +50,18 @@ class Args:
   """title of the page"""
 
 
-def main(argv: Sequence[str] | None = None) -> pathlib.Path:
-  """CLI entry point: writes the report and prints the path of its index.html."""
+def main(argv: Sequence[str] | None = None) -> int:
+  """CLI entry point: writes the report and prints the path of its index.html; returns the exit code."""
   args = tyro.cli(Args, args=argv, prog="bitterwarp-report", description=__doc__.split("\n\n")[0])
   for name in ("reps", "last", "min_runs", "top_k"):
     if getattr(args, name) < 1:
-      raise SystemExit(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-  if not args.results.exists():
-    raise SystemExit(
-      f"no results at {args.results}: pass the Parquet file or folder that bitterwarp-sweep wrote"
-    )
-  rows = report.load_results(args.results)
+      raise SystemExit(
+        f"bitterwarp-report: error: --{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}"
+      )
+  try:
+    rows = report.load_results(args.results)
+  except (FileNotFoundError, ValueError) as exc:
+    raise SystemExit(f"bitterwarp-report: error: {exc}") from None
   opts = report.ReportOptions(
     reps=args.reps,
     seed=args.seed,
@@ -66,10 +71,10 @@ def main(argv: Sequence[str] | None = None) -> pathlib.Path:
     baseline=args.baseline,
     title=args.title,
   )
-  index = report.build_report(rows, args.out, opts, source=str(args.results))
+  index = report.build_report(rows, args.out, opts, source=" ".join(map(str, args.results)))
   print(index)
-  return index
+  return 0
 
 
 if __name__ == "__main__":
-  main()
+  raise SystemExit(main())

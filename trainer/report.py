@@ -54,14 +54,13 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import pandas as pd
-import pyarrow.parquet as pq
 import scipy.stats
 import statsmodels.api as sm
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from rliable import library as rly
 
-from bitterwarp.trainer import results_schema
+from bitterwarp.trainer import curves, results_schema
 from bitterwarp.trainer.config import CRITIC_CHOICES, NETWORK_CHOICES, PLASTICITY_CHOICES
 
 SLOTS = ("critic", "network", "plasticity")
@@ -136,11 +135,10 @@ def is_dog(task: str) -> bool:
 # ---------------------------------------------------------------------------------------------
 
 
-def load_results(path: str | pathlib.Path) -> pd.DataFrame:
-  """Reads a results Parquet file or dataset folder, checked against `results_schema.SCHEMA`."""
-  table = pq.read_table(path)
-  results_schema.check(table.schema)
-  return table.select(list(results_schema.COLUMNS)).to_pandas()
+def load_results(paths: str | pathlib.Path | Sequence[str | pathlib.Path]) -> pd.DataFrame:
+  """The results rows of train runs, sweeps or Parquet files (`results_schema.load`: older files
+  upgraded, each evaluation point once), in the columns of `results_schema.SCHEMA`."""
+  return results_schema.load(paths).to_pandas()
 
 
 def run_table(rows: pd.DataFrame, last: int = 10) -> pd.DataFrame:
@@ -1132,6 +1130,20 @@ def build_report(
       + page.csv(pd.DataFrame(incomplete), "incomplete_configs")
       + ".</p>"
     )
+
+  # -- learning curves --
+  figs, curve_table = curves.write(rows, out / "fig", opts.last, opts.baseline)
+  page.add("<h2>Learning curves</h2>")
+  page.add(
+    "<p>Per task and replay ratio, each configuration's evaluation return (and success rate on MetaWorld) "
+    "at each evaluation point: the mean over its seeds, with a band of 95% CI of that mean (1.96 standard "
+    f"errors over the seeds). Figures with more than {curves.MAX_CONFIGS} configurations show the best "
+    f"{curves.MAX_CONFIGS} by score and SAC. The table: per configuration, the seeds, the last step every "
+    f"seed reached, the final return and the score (last {opts.last} points), mean ± std over seeds.</p>"
+  )
+  for path, caption in figs:
+    page.fig(path, caption)
+  page.add(_table(curve_table) + "<p>" + page.csv(curve_table, "curves") + "</p>")
 
   # -- takeaways --
   tk = takeaways(runs, r, s, opts.min_runs)

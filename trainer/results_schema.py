@@ -19,7 +19,12 @@ point); a null float, as `pa.Table.from_pandas` writes NaN, is read as NaN.
 
 from __future__ import annotations
 
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 # name -> (arrow type, doc). Order is the column order of the files.
 COLUMNS: dict[str, tuple[pa.DataType, str]] = {
@@ -108,6 +113,12 @@ METRIC_COLUMNS = (
   "actor_grad_norm",
 )
 SUITES = ("dmc", "metaworld")
+# Where results live: a train run's rows (`<run dir>/metrics.parquet`), a sweep's finished
+# populations (`<sweep dir>/results/<pop_id>.parquet`) and its populations' rows so far
+# (`<sweep dir>/pops/<pop_id>/run/metrics.parquet`).
+RUN_FILE = "metrics.parquet"
+SWEEP_RESULTS_DIR = "results"
+SWEEP_POPS_DIR = "pops"
 # Metric columns as older code wrote them (the loop's `metrics.parquet` before it logged the final
 # names): old name -> name in `SCHEMA`. `upgrade` applies it.
 RENAMED = {"dormant_critic": "dormant_ratio", "srank_critic": "srank"}
@@ -195,3 +206,64 @@ def check(schema: pa.Schema) -> None:
     numeric = pa.types.is_integer(typ) or pa.types.is_floating(typ)
     if got != typ and not (numeric and (pa.types.is_integer(got) or pa.types.is_floating(got))):
       raise ValueError(f"column {name!r} has type {got}, expected {typ}")
+
+
+def result_files(path: str | os.PathLike) -> list[Path]:
+  """The Parquet files of results at `path`: a Parquet file, a train run's directory, a sweep's
+  directory (its finished populations and the rows so far of the others), or any folder of
+  Parquet files (searched recursively).
+
+  Raises:
+    FileNotFoundError: when `path` holds no results, with what it expected.
+  """
+  path = Path(path)
+  if path.is_file():
+    return [path]
+  if not path.is_dir():
+    raise FileNotFoundError(f"no results at {path}: it does not exist")
+  if (path / RUN_FILE).is_file():
+    return [path / RUN_FILE]
+  if (path / SWEEP_RESULTS_DIR).is_dir() or (path / SWEEP_POPS_DIR).is_dir():
+    # The populations' own rows first: a finished population's result file (later) wins.
+    files = sorted((path / SWEEP_POPS_DIR).glob(f"*/run/{RUN_FILE}"))
+    files += sorted((path / SWEEP_RESULTS_DIR).glob("*.parquet"))
+  else:
+    files = sorted(path.rglob("*.parquet"))
+  if not files:
+    raise FileNotFoundError(
+      f"no results in {path}: pass a train run (its folder or metrics.parquet), a sweep's folder, "
+      "or Parquet files of results rows"
+    )
+  return files
+
+
+def load(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> pa.Table:
+  """The results rows of one or several inputs (see `result_files`) in `SCHEMA`, files of older
+  code upgraded (`upgrade`), sorted by (run_id, env_steps).
+
+  A run's evaluation point that several inputs hold (a sweep's result file and the same
+  population's metrics.parquet, or one run passed twice) counts once: the last input's row.
+
+  Raises:
+    FileNotFoundError: an input holds no results.
+    ValueError: a file lacks a column of `SCHEMA` (after `upgrade`) or has a wrong type.
+  """
+  if isinstance(paths, str | os.PathLike):
+    paths = [paths]
+  tables = []
+  for path in paths:
+    for f in result_files(path):
+      t = upgrade(pq.read_table(f))
+      try:
+        check(t.schema)
+      except ValueError as exc:
+        raise ValueError(f"{f}: {exc}") from None
+      tables.append(t.select(list(COLUMNS)).cast(SCHEMA))
+  if not tables:
+    raise FileNotFoundError("no results: pass a train run, a sweep's folder, or Parquet files")
+  t = pa.concat_tables(tables)
+  # Keep the last row of each (run_id, env_steps).
+  t = t.append_column("_order", pa.array(range(len(t)), pa.int64()))
+  last = t.group_by(["run_id", "env_steps"]).aggregate([("_order", "max")])["_order_max"]
+  t = t.take(last).drop_columns(["_order"])
+  return t.sort_by([("run_id", "ascending"), ("env_steps", "ascending")])
