@@ -506,18 +506,24 @@ def markdown(result: dict) -> str:
   return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-  """CLI entry point: prints the Markdown table and writes the `--out` JSON."""
+def main(argv: Sequence[str] | None = None) -> int:
+  """CLI entry point: prints the Markdown table and writes the `--out` JSON; returns the exit code."""
   # Warp's init banner and module-load lines (log level INFO in 1.19) would mix into the table.
   wp.config.quiet = True
   wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
   cfg = tyro.cli(Config, args=argv, prog="bitterwarp-bench", description=__doc__.split("\n\n")[0])
+  unknown = [n for n in cfg.tasks if n not in task_registry.names()]
+  if unknown:  # as `run` says it, but as one line
+    raise SystemExit(
+      f"bitterwarp-bench: error: unknown tasks {unknown}; valid: {', '.join(task_registry.names())}"
+    )
   result = run(cfg, argv)
   print(markdown(result))
   if cfg.out is not None:
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     cfg.out.write_text(json.dumps(result, indent=2) + "\n")
+  return 0
 
 
 if __name__ == "__main__":
-  main()
+  sys.exit(main())

@@ -356,8 +356,9 @@ def markdown(result: dict, top: int = 0) -> str:
   return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-  """CLI entry point: prints the table; writes `--out` JSON and `--trace` Chrome trace."""
+def main(argv: Sequence[str] | None = None) -> int:
+  """CLI entry point: prints the table; writes `--out` JSON and `--trace` Chrome trace; returns the exit
+  code."""
   # Warp's init banner and module-load lines (log level INFO in 1.19) would mix into the table.
   wp.config.quiet = True
   wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
@@ -366,6 +367,10 @@ def main(argv: Sequence[str] | None = None) -> None:
   if sys.__stderr__ is not None:
     faulthandler.register(signal.SIGTERM, file=sys.__stderr__, chain=True)
   cfg = tyro.cli(Config, args=argv, prog="bitterwarp-profile", description=__doc__.split("\n\n")[0])
+  if cfg.task not in task_registry.names():
+    raise SystemExit(
+      f"bitterwarp-profile: error: unknown task {cfg.task!r}; valid: {', '.join(task_registry.names())}"
+    )
   result = profile_step(cfg, argv)
   print(markdown(result, cfg.top))
   if cfg.trace is not None:
@@ -373,7 +378,8 @@ def main(argv: Sequence[str] | None = None) -> None:
   if cfg.out is not None:
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     cfg.out.write_text(json.dumps(result, indent=2) + "\n")
+  return 0
 
 
 if __name__ == "__main__":
-  main()
+  sys.exit(main())
