@@ -33,6 +33,10 @@ as Nauman et al. (2024) do:
     * "does not": otherwise (the CI contains 0, or lies on the other side).
   The claims and their estimates are listed in `CLAIMS`.
 
+The page opens with the learning curves (`trainer/curves.py`: per task and replay ratio, each
+configuration's mean over seeds with the band of a 95% CI of that mean), which every run has, even
+one too short for a score. `load_results` reads train runs, sweeps or Parquet files, in any number.
+
 `build_report` writes the folder: `index.html`, `fig/*.png` (matplotlib, Agg) and `tables/*.csv`.
 The page loads no external resource, so it opens offline.
 
