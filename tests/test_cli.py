@@ -262,3 +262,25 @@ def test_rendered_frames_follow_the_states(tiny_run):
   assert np.abs(a.astype(int) - b.astype(int)).mean() > 1
   with pytest.raises(eval_cli.EvalError, match="cameras"):
     eval_cli.render(mjm, states, 64, 48, "no-such-camera", backend)
+
+
+def test_checkpoint_rows_of_older_code_resume_in_the_schema(tiny_run):
+  """A checkpoint written before the loop logged the final names: its rows come back renamed, with
+  the config parts and run_id; rows of today's checkpoints come back as they are."""
+  from bitterwarp.trainer.loop import _upgrade_rows
+
+  rows = pq.read_table(tiny_run / results_schema.RUN_FILE).to_pylist()
+  derived = ("critic", "network", "plasticity", "run_id")
+  old = [
+    {
+      {"dormant_ratio": "dormant_critic", "srank": "srank_critic"}.get(k, k): v
+      for k, v in r.items()
+      if k not in derived
+    }
+    for r in rows
+  ]
+  got = _upgrade_rows(old)
+  assert all(set(g) == set(r) for g, r in zip(got, rows, strict=True))
+  for g, r in zip(got, rows, strict=True):
+    assert all(g[k] == r[k] or (g[k] != g[k] and r[k] != r[k]) for k in r), r["run_id"]
+  assert _upgrade_rows(rows) == rows and list(_upgrade_rows(rows)[0]) == list(rows[0])
