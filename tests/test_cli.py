@@ -247,10 +247,10 @@ def test_eval_video_renders_the_agent(tiny_run, tmp_path):
   assert img.shape == (64, 96, 3) and img.std() > 10  # a scene, not a blank frame
 
 
-def test_rendered_frames_follow_the_states(tiny_run):
-  """In-process rendering: the frame changes with the state, and the first camera is used."""
+def test_rendered_frames_follow_the_states(tiny_run, tmp_path):
+  """In-process rendering: the frame changes with the state; a camera the model lacks is refused."""
   backend = _gl_or_skip()
-  trainer, _ = eval_cli.load_trainer(tiny_run, "cpu")
+  trainer, _ = eval_cli.load_trainer(tiny_run, "cpu", scratch=tmp_path)
   states = eval_cli.episode_states(trainer, 0, seed=0, steps=3)
   assert states["qpos"].shape == (3, trainer.world.mjm.nq)
   moved = {k: v.copy() for k, v in states.items()}

@@ -590,7 +590,7 @@ def test_curves_alias_writes_figures_and_table(tmp_path, capsys):
   )
   assert curves_cli.main([str(path), str(tmp_path / "dup.parquet"), "--out", str(tmp_path / "out")]) == 0
   for name in ("hopper-hop_rr2_return", "mw-reach_rr2_return", "mw-reach_rr2_success"):
-    assert (tmp_path / "out" / f"curves_{name}.png").stat().st_size > 1000
+    assert (tmp_path / "out" / f"{name}.png").stat().st_size > 1000
   table = (tmp_path / "out" / "curves.md").read_text()
   assert "| mw-reach | 2 | none+none+none | 3 | 12,000 | 12.0 ± 0.8 |" in table
   assert "| mw-reach | 2 | none+none+none | 3 | 12,000 |" in capsys.readouterr().out

@@ -56,7 +56,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   if df.empty:
     print("bitterwarp-curves: error: no rows match the given tasks, configs and RR", file=sys.stderr)
     return 2
-  figs, s = curves.write(df, args.out, args.last, k=max(df["config"].nunique(), 1))
+  # Every configuration in each figure; file names <task>_rr<RR>_<metric>.png, as docs/results.md's.
+  figs, s = curves.write(df, args.out, args.last, k=max(df["config"].nunique(), 1), prefix="")
   table = [
     "| task | RR | config | seeds | last step | final return | score (last 10) | success (last 10) |",
     "|---|---|---|---|---|---|---|---|",

@@ -104,8 +104,9 @@ def write(
   last: int = 10,
   baseline: str = "none+none+none",
   k: int = MAX_CONFIGS,
+  prefix: str = "curves_",
 ) -> tuple[list[tuple[pathlib.Path, str]], pd.DataFrame]:
-  """Writes `out/curves_<task>_rr<RR>_<metric>.png` per task, replay ratio and metric (`success`
+  """Writes `out/<prefix><task>_rr<RR>_<metric>.png` per task, replay ratio and metric (`success`
   on MetaWorld only); returns the (path, caption) of each figure and the `summary` table."""
   out = pathlib.Path(out)
   table = summary(rows, last)
@@ -116,6 +117,6 @@ def write(
     which = "" if len(configs) == len(t) else f" (the best {k} of {len(t)} configurations by score, and SAC)"
     metrics = ["return"] + (["success"] if d["success"].notna().any() else [])
     for metric in metrics:
-      p = plot(d, task, int(rr), metric, configs, out / f"curves_{task}_rr{rr}_{metric}.png")
+      p = plot(d, task, int(rr), metric, configs, out / f"{prefix}{task}_rr{rr}_{metric}.png")
       figs.append((p, f"Learning curve, {task}, RR {rr}: {metric}{which}"))
   return figs, table
