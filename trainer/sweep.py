@@ -38,11 +38,10 @@ so only checkpoint resume after a lost task needs `out` on a filesystem shared b
 
 Results. `out/results/<pop_id>.parquet`, one file per population, written atomically with its
 SHA-256 in the ledger; the folder is one Parquet dataset with `results_schema.SCHEMA`'s columns
-first (the loop's rows already carry them, under the same names as a `bitterwarp-train` run's
-`metrics.parquet`), then the loop's other row fields (alpha, beta, td_train, td_val, ..., stopped,
-updates, eval_index, agent) and `pop_id`. Wall times are
-dropped, so a result file is a pure function of the spec and the population: bit-equal on the CPU
-whether or not the sweep was interrupted.
+first (the loop's rows carry them, as in a `bitterwarp-train` run's `metrics.parquet`), then
+the loop's other row fields (alpha, beta, td_train, td_val, ..., stopped, updates, eval_index,
+agent) and `pop_id`. Wall times are dropped, so a result file is a pure function of the spec and
+the population: bit-equal on the CPU whether or not the sweep was interrupted.
 """
 
 from __future__ import annotations
