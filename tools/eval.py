@@ -13,11 +13,12 @@ rows as Parquet (`--out`, default RUN_DIR/eval.parquet). The run directory is on
 `--seed` the run's own evaluation seed (env_seed + 2 + the point's index) and its episode count,
 the returns are those of the run's evaluation point at the checkpoint's step.
 
-The same from Python (`Trainer.evaluate()` adds the run's next evaluation point, with every
-metric of the study):
+From Python, `load_trainer` gives the restored `Trainer` (built from the checkpoint's saved
+`TrainConfig` in a scratch directory, then `load_state_dict`); its `evaluate()` runs the run's next
+evaluation point, with every metric of the study:
 
-    sd = checkpoint.load_latest("runs/demo/checkpoints")[1]
-    trainer = Trainer(TrainConfig(**sd["config"]), resume=False); trainer.load_state_dict(sd)
+    from bitterwarp.tools.eval import load_trainer
+    trainer, step = load_trainer("runs/demo")
     rows = trainer.evaluate()
 
 `--video out.mp4` renders one episode of the first chosen agent with MuJoCo's renderer
