@@ -1,6 +1,6 @@
 """The study report: aggregation of the results table, figures and a self-contained HTML page.
 
-Reads the rows of `schema.SCHEMA` (one per agent and evaluation point) and aggregates them
+Reads the rows of `results_schema.SCHEMA` (one per agent and evaluation point) and aggregates them
 as Nauman et al. (2024) do:
 
 - Score of a run: the mean of its last `last` (10) evaluation points, ordered by `env_steps`. A run
@@ -33,6 +33,10 @@ as Nauman et al. (2024) do:
     * "does not": otherwise (the CI contains 0, or lies on the other side).
   The claims and their estimates are listed in `CLAIMS`.
 
+The page opens with the learning curves (`trainer/study/curves.py`: per task and replay ratio, each
+configuration's mean over seeds with the band of a 95% CI of that mean), which every run has, even
+one too short for a score. `load_results` reads train runs, sweeps or Parquet files, in any number.
+
 `build_report` writes the folder: `index.html`, `fig/*.png` (matplotlib, Agg) and `tables/*.csv`.
 The page loads no external resource, so it opens offline.
 
@@ -54,15 +58,15 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import pandas as pd
-import pyarrow.parquet as pq
 import scipy.stats
 import statsmodels.api as sm
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 from rliable import library as rly
 
+from bitterwarp.trainer import results_schema
 from bitterwarp.trainer.config import CRITIC_CHOICES, NETWORK_CHOICES, PLASTICITY_CHOICES
-from bitterwarp.trainer.study import schema
+from bitterwarp.trainer.study import curves
 
 SLOTS = ("critic", "network", "plasticity")
 SLOT_CHOICES = {"critic": CRITIC_CHOICES, "network": NETWORK_CHOICES, "plasticity": PLASTICITY_CHOICES}
@@ -136,18 +140,17 @@ def is_dog(task: str) -> bool:
 # ---------------------------------------------------------------------------------------------
 
 
-def load_results(path: str | pathlib.Path) -> pd.DataFrame:
-  """Reads a results Parquet file or dataset folder, checked against `schema.SCHEMA`."""
-  table = pq.read_table(path)
-  schema.check(table.schema)
-  return table.select(list(schema.COLUMNS)).to_pandas()
+def load_results(paths: str | pathlib.Path | Sequence[str | pathlib.Path]) -> pd.DataFrame:
+  """The results rows of train runs, sweeps or Parquet files (`results_schema.load`: older files
+  upgraded, each evaluation point once), in the columns of `results_schema.SCHEMA`."""
+  return results_schema.load(paths).to_pandas()
 
 
 def run_table(rows: pd.DataFrame, last: int = 10) -> pd.DataFrame:
   """One row per run: its key columns, `n_points`, and the last-`last` means of every value.
 
   Args:
-    rows: results rows (the columns of `schema.SCHEMA`).
+    rows: results rows (the columns of `results_schema.SCHEMA`).
     last: evaluation points averaged at the end of each run (10 in the study).
 
   Returns:
@@ -157,7 +160,7 @@ def run_table(rows: pd.DataFrame, last: int = 10) -> pd.DataFrame:
   Raises:
     ValueError: when a run_id names two different runs, or a run has two run_ids.
   """
-  keys = [c for c in schema.KEY_COLUMNS if c != "run_id"]
+  keys = [c for c in results_schema.KEY_COLUMNS if c != "run_id"]
   names = rows.groupby("run_id")[keys].nunique()
   bad = names.index[(names > 1).any(axis=1)].tolist()
   if bad:
@@ -166,7 +169,7 @@ def run_table(rows: pd.DataFrame, last: int = 10) -> pd.DataFrame:
   dup = ids[ids > 1]
   if len(dup):
     raise ValueError(f"runs with several run_ids (a grid point run twice?): {dup.index.tolist()[:5]}")
-  values = ["return", "success", *schema.METRIC_COLUMNS]
+  values = ["return", "success", *results_schema.METRIC_COLUMNS]
   ordered = rows.sort_values(["run_id", "env_steps"], kind="stable")
   tail = ordered.groupby("run_id", sort=True).tail(last)
   out = rows.groupby("run_id", sort=True)[keys].first()
@@ -510,7 +513,9 @@ def spearman(
   return frame(rho), frame(p), frame(n)
 
 
-def ols(runs: pd.DataFrame, scoring: Scoring, metrics: Sequence[str] = schema.METRIC_COLUMNS) -> pd.DataFrame:
+def ols(
+  runs: pd.DataFrame, scoring: Scoring, metrics: Sequence[str] = results_schema.METRIC_COLUMNS
+) -> pd.DataFrame:
   """OLS of the score on each metric alone (with intercept) over a group's runs.
 
   The regressor is symlog(metric), except for the dormant ratio (raw), as in the study's appendix.
@@ -1130,6 +1135,20 @@ def build_report(
       + page.csv(pd.DataFrame(incomplete), "incomplete_configs")
       + ".</p>"
     )
+
+  # -- learning curves --
+  figs, curve_table = curves.write(rows, out / "fig", opts.last, opts.baseline)
+  page.add("<h2>Learning curves</h2>")
+  page.add(
+    "<p>Per task and replay ratio, each configuration's evaluation return (and success rate on MetaWorld) "
+    "at each evaluation point: the mean over its seeds, with a band of 95% CI of that mean (1.96 standard "
+    f"errors over the seeds). Figures with more than {curves.MAX_CONFIGS} configurations show the best "
+    f"{curves.MAX_CONFIGS} by score and SAC. The table: per configuration, the seeds, the last step every "
+    f"seed reached, the final return and the score (last {opts.last} points), mean ± std over seeds.</p>"
+  )
+  for path, caption in figs:
+    page.fig(path, caption)
+  page.add(_table(curve_table) + "<p>" + page.csv(curve_table, "curves") + "</p>")
 
   # -- takeaways --
   tk = takeaways(runs, r, s, opts.min_runs)
