@@ -1067,16 +1067,30 @@ class _Page:
 def build_report(
   rows: pd.DataFrame, out: str | pathlib.Path, opts: ReportOptions = ReportOptions(), source: str = ""
 ) -> pathlib.Path:
-  """Writes the report folder (`index.html`, `fig/`, `tables/`) and returns index.html's path."""
+  """Writes the report folder (`index.html`, `fig/`, `tables/`) and returns index.html's path.
+
+  The page's sections, in order: the data, the learning curves, the takeaways, the third-, first-
+  and second-order comparisons per group and replay ratio, and the metrics against the score.
+  """
   out = pathlib.Path(out)
   (out / "fig").mkdir(parents=True, exist_ok=True)
   (out / "tables").mkdir(parents=True, exist_ok=True)
   runs = run_table(rows, opts.last)
   page = _Page(out)
-  rrs = replay_ratios(runs)
-  r, s = opts.reps, opts.seed
+  _data_section(page, rows, runs, opts, source)
+  _curves_section(page, rows, opts)
+  _takeaways_section(page, runs, opts)
+  _order_sections(page, runs, opts)
+  _metrics_section(page, runs)
+  return _write_page(page, opts.title)
 
-  # -- data summary --
+
+def _data_section(
+  page: _Page, rows: pd.DataFrame, runs: pd.DataFrame, opts: ReportOptions, source: str
+) -> None:
+  """The title, the source and what the rows hold; runs without a score; configs missing a task."""
+  rrs = replay_ratios(runs)
+  r = opts.reps
   page.add(f"<h1>{html.escape(opts.title)}</h1>")
   when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
   page.add(
@@ -1136,7 +1150,10 @@ def build_report(
       + ".</p>"
     )
 
-  # -- learning curves --
+
+def _curves_section(page: _Page, rows: pd.DataFrame, opts: ReportOptions) -> None:
+  """Learning curves per task and replay ratio, with their summary table."""
+  out = page.out
   figs, curve_table = curves.write(rows, out / "fig", opts.last, opts.baseline)
   page.add("<h2>Learning curves</h2>")
   page.add(
@@ -1150,7 +1167,10 @@ def build_report(
     page.fig(path, caption)
   page.add(_table(curve_table) + "<p>" + page.csv(curve_table, "curves") + "</p>")
 
-  # -- takeaways --
+
+def _takeaways_section(page: _Page, runs: pd.DataFrame, opts: ReportOptions) -> None:
+  """The study's headline claims, each with its estimate, interval and verdict."""
+  r, s = opts.reps, opts.seed
   tk = takeaways(runs, r, s, opts.min_runs)
   page.add("<h2>Takeaways: the study's headline claims</h2>")
   page.add(
@@ -1171,7 +1191,10 @@ def build_report(
   )
   page.add("<p>" + page.csv(tk, "takeaways") + "</p>")
 
-  # -- third, first, second order per scoring and RR --
+
+def _order_sections(page: _Page, runs: pd.DataFrame, opts: ReportOptions) -> None:
+  """Third, first and second order, per scoring group and replay ratio."""
+  rrs = replay_ratios(runs)
   sections = {"third": [], "first": [], "second": []}
   for sc in SCORINGS:
     for rr in rrs:
@@ -1181,65 +1204,8 @@ def build_report(
         for k in sections:
           sections[k].append(f"<h3>{html.escape(head)}</h3><p class='note'>No scored runs.</p>")
         continue
-      rank = ranking(runs, sc, rr, r, s)
-      improve = probability_of_improvement(runs, sc, rr, opts.baseline, r, s)
-      cfgs = list(rank["config"][: opts.top_k])
-      if opts.baseline in set(rank["config"]) and opts.baseline not in cfgs:
-        cfgs.append(opts.baseline)
-      taus, prof, cis = performance_profiles(runs, sc, rr, cfgs, r, s)
-      sub = _Page(out, figures=page.figures)
-      sub.add(f"<h3>{html.escape(head)}</h3>")
-      sub.fig(
-        plot_ranking(rank, f"Every configuration ranked: {head}", out / "fig" / f"ranking_{tag}.png"),
-        f"Third order: IQM of every configuration, {head}",
-      )
-      if len(improve):
-        sub.fig(
-          plot_poi(improve, f"Probability of improvement over SAC: {head}", out / "fig" / f"poi_{tag}.png"),
-          f"P(config > {opts.baseline}), {head}",
-        )
-      if prof:
-        sub.fig(
-          plot_profiles(
-            taus,
-            prof,
-            cis,
-            f"Performance profiles (top {opts.top_k} + SAC): {head}",
-            out / "fig" / f"profiles_{tag}.png",
-          ),
-          f"Score distributions, {head}",
-        )
-      sub.add(
-        "<p>"
-        + page.csv(rank, f"ranking_{tag}")
-        + (" · " + page.csv(improve, f"poi_{tag}") if len(improve) else "")
-        + "</p>"
-      )
-      sections["third"].append("".join(sub.parts))
-      fo = first_order(runs, sc, rr, r, s)
-      sections["first"].append(
-        f"<h3>{html.escape(head)}</h3>"
-        + _figure(f"fig/first_order_{tag}.png", f"First order, {head}")
-        + "<p>"
-        + page.csv(fo, f"first_order_{tag}")
-        + "</p>"
-      )
-      page.figures.append(
-        plot_first_order(fo, f"First-order marginals: {head}", out / "fig" / f"first_order_{tag}.png")
-      )
-      so = second_order(runs, sc, rr, r, s)
-      sections["second"].append(
-        f"<h3>{html.escape(head)}</h3>"
-        + _figure(f"fig/second_order_{tag}.png", f"Second order, {head}")
-        + "<p>"
-        + page.csv(so, f"second_order_{tag}")
-        + "</p>"
-      )
-      page.figures.append(
-        plot_second_order(
-          so, f"Second-order marginals (IQM): {head}", out / "fig" / f"second_order_{tag}.png"
-        )
-      )
+      for k, part in zip(sections, _group_sections(page, runs, sc, rr, tag, head, opts), strict=True):
+        sections[k].append(part)
   page.add(
     "<h2>Third order: every configuration ranked</h2>"
     "<p>Per group and replay ratio: IQM with CI, probability of improvement over SAC "
@@ -1254,7 +1220,75 @@ def build_report(
   )
   page.add("<h2>Second order: pairs, marginalized over the third slot</h2>" + "".join(sections["second"]))
 
-  # -- metrics vs score --
+
+def _group_sections(
+  page: _Page, runs: pd.DataFrame, sc: Scoring, rr: int, tag: str, head: str, opts: ReportOptions
+) -> tuple[str, str, str]:
+  """One group and replay ratio's third-, first- and second-order HTML (figures written)."""
+  out, r, s = page.out, opts.reps, opts.seed
+  rank = ranking(runs, sc, rr, r, s)
+  improve = probability_of_improvement(runs, sc, rr, opts.baseline, r, s)
+  cfgs = list(rank["config"][: opts.top_k])
+  if opts.baseline in set(rank["config"]) and opts.baseline not in cfgs:
+    cfgs.append(opts.baseline)
+  taus, prof, cis = performance_profiles(runs, sc, rr, cfgs, r, s)
+  sub = _Page(out, figures=page.figures)
+  sub.add(f"<h3>{html.escape(head)}</h3>")
+  sub.fig(
+    plot_ranking(rank, f"Every configuration ranked: {head}", out / "fig" / f"ranking_{tag}.png"),
+    f"Third order: IQM of every configuration, {head}",
+  )
+  if len(improve):
+    sub.fig(
+      plot_poi(improve, f"Probability of improvement over SAC: {head}", out / "fig" / f"poi_{tag}.png"),
+      f"P(config > {opts.baseline}), {head}",
+    )
+  if prof:
+    sub.fig(
+      plot_profiles(
+        taus,
+        prof,
+        cis,
+        f"Performance profiles (top {opts.top_k} + SAC): {head}",
+        out / "fig" / f"profiles_{tag}.png",
+      ),
+      f"Score distributions, {head}",
+    )
+  sub.add(
+    "<p>"
+    + page.csv(rank, f"ranking_{tag}")
+    + (" · " + page.csv(improve, f"poi_{tag}") if len(improve) else "")
+    + "</p>"
+  )
+  third = "".join(sub.parts)
+  fo = first_order(runs, sc, rr, r, s)
+  first = (
+    f"<h3>{html.escape(head)}</h3>"
+    + _figure(f"fig/first_order_{tag}.png", f"First order, {head}")
+    + "<p>"
+    + page.csv(fo, f"first_order_{tag}")
+    + "</p>"
+  )
+  page.figures.append(
+    plot_first_order(fo, f"First-order marginals: {head}", out / "fig" / f"first_order_{tag}.png")
+  )
+  so = second_order(runs, sc, rr, r, s)
+  second = (
+    f"<h3>{html.escape(head)}</h3>"
+    + _figure(f"fig/second_order_{tag}.png", f"Second order, {head}")
+    + "<p>"
+    + page.csv(so, f"second_order_{tag}")
+    + "</p>"
+  )
+  page.figures.append(
+    plot_second_order(so, f"Second-order marginals (IQM): {head}", out / "fig" / f"second_order_{tag}.png")
+  )
+  return third, first, second
+
+
+def _metrics_section(page: _Page, runs: pd.DataFrame) -> None:
+  """Spearman correlations and OLS of the score against each metric."""
+  out = page.out
   page.add("<h2>Metrics vs score</h2>")
   page.add(
     "<p>Run-level values (last-ten means), all replay ratios pooled, per group; MetaWorld scored by "
@@ -1284,10 +1318,14 @@ def build_report(
     page.fig(plot_spearman(mats, out / "fig" / "spearman.png"), "Spearman correlations of score and metrics")
   page.add("".join(ols_parts))
 
+
+def _write_page(page: _Page, title: str) -> pathlib.Path:
+  """Writes index.html from the page's parts; returns its path."""
+  out = page.out
   doc = (
     "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
     "<meta name='viewport' content='width=device-width, initial-scale=1'>"
-    f"<link rel='icon' href='data:,'><title>{html.escape(opts.title)}</title><style>{_CSS}</style></head>"
+    f"<link rel='icon' href='data:,'><title>{html.escape(title)}</title><style>{_CSS}</style></head>"
     f"<body>{''.join(page.parts)}</body></html>\n"
   )
   index = out / "index.html"
