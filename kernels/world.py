@@ -26,6 +26,7 @@ and the observation from the pool: no branch, no pass over other worlds. The nex
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any, Protocol
 
 import mujoco
@@ -169,9 +170,10 @@ def _keep_acc_sensors(
 def _finish_step(
   # Data in:
   episode_len: int,
+  reset_on_overflow: bool,
   bad_in: wp.array[bool],
-  overflow_in: wp.array[int],
   # Data out:
+  overflow_out: wp.array[int],
   steps_out: wp.array[int],
   reward_out: wp.array[float],
   terminated_out: wp.array[bool],
@@ -179,14 +181,23 @@ def _finish_step(
   done_out: wp.array[bool],
   sticky_overflow_out: wp.array[int],
   counters_out: wp.array[int],
+  overflow_resets_out: wp.array[int],
 ):
   """Time limit, bad-state handling, overflow bookkeeping and the reset mask."""
   worldid = wp.tid()
   steps = steps_out[worldid] + 1
   steps_out[worldid] = steps
   bad = bad_in[worldid]
+  # mujoco_warp only ever sets bits of d.overflow: read this step's and clear them.
+  ovf = overflow_out[worldid]
+  overflow_out[worldid] = 0
+  # on_overflow="reset": a world that overflowed a buffer ends its episode as truncated.
+  reset_ovf = reset_on_overflow and (ovf & wp.static(int(BUFFER_OVERFLOW))) != 0
+  if reset_ovf:
+    overflow_resets_out[worldid] = overflow_resets_out[worldid] + 1
+    ovf = ovf & ~wp.static(int(BUFFER_OVERFLOW))
   terminated = terminated_out[worldid] and not bad
-  truncated = steps >= episode_len or bad
+  truncated = steps >= episode_len or bad or reset_ovf
   r = reward_out[worldid]
   if bad or not wp.isfinite(r):
     reward_out[worldid] = 0.0
@@ -194,8 +205,7 @@ def _finish_step(
   truncated_out[worldid] = truncated and not terminated
   done = terminated or truncated
   done_out[worldid] = done
-  # Sticky overflow: OR in before any reset clears the world's bits.
-  ovf = overflow_in[worldid]
+  # Sticky overflow: kept until check_overflow() (strict policy) reads it.
   sticky_overflow_out[worldid] = sticky_overflow_out[worldid] | ovf
   if bad:
     wp.atomic_add(counters_out, 0, 1)
@@ -352,6 +362,7 @@ class World:
     episode_len: int | None = None,
     rng_keys=None,
     seeds=None,
+    on_overflow: str = "reset",
   ):
     """Builds the worlds and resets them all.
 
@@ -374,9 +385,20 @@ class World:
       seeds: per-world seeds of the random streams (N ints); default: `seed` for every world.
         Worlds of two seeds in one `World` (training and validation worlds, say) draw exactly
         what they would in two, and step in one pass.
+      on_overflow: what a step that overflows a contact or constraint buffer (`nconmax`,
+        `njmax`) does to its world. "reset" (default): the step's result is kept as computed
+        (finite, but with the rows that did not fit left out), the world's episode ends as
+        truncated (bootstrapped, not terminated) and the world resets; `stats()` counts these
+        as `overflow_resets`, and the next `sync()` warns. A rare state past the buffers then
+        costs one episode, not a run. "raise": the strict check, the next `sync()` raises
+        `OverflowError_` naming the buffer to grow. Loading a state (`restore`,
+        `load_mujoco_states`, `set_states`) and refilling the reset pool raise under both.
     """
     if nworld < 1:
       raise ValueError(f"nworld must be >= 1, got {nworld}")
+    if on_overflow not in ("reset", "raise"):
+      raise ValueError(f"on_overflow must be 'reset' or 'raise', got {on_overflow!r}")
+    self.on_overflow = on_overflow
     wp.init()
     self.task = task
     self.spec = task.spec
@@ -420,6 +442,9 @@ class World:
       self.actions = wp.zeros((n, int(self.spec.act_dim)), dtype=float)
       self.success = wp.zeros(n, dtype=float)
       self.sticky_overflow = wp.zeros(n, dtype=int)
+      # Episodes each world ended because a step overflowed a buffer (on_overflow="reset").
+      self.overflow_resets = wp.zeros(n, dtype=int)
+      self._overflow_resets_warned = 0
       # counters: [bad-state resets, solver iteration-limit hits, pool reuses]
       self.counters = wp.zeros(3, dtype=int)
       self._sensor_saved = wp.zeros((n, max(mjm.nsensordata, 1)), dtype=float)
@@ -521,8 +546,9 @@ class World:
     wp.launch(
       _finish_step,
       dim=self.nworld,
-      inputs=[self.episode_len, self.bad, self.d.overflow],
+      inputs=[self.episode_len, self.on_overflow == "reset", self.bad],
       outputs=[
+        self.d.overflow,
         self.steps,
         self.reward,
         self.terminated,
@@ -530,6 +556,7 @@ class World:
         self.done,
         self.sticky_overflow,
         self.counters,
+        self.overflow_resets,
       ],
     )
     wp.launch(
@@ -608,8 +635,13 @@ class World:
     # activations).
     flags = self.m.opt.disableflags
     self.m.opt.disableflags = flags | mjw.DisableBit.ACTUATION
+    episode = self.episode.numpy()
     try:
-      mjw.forward(self.m, self.pool.d)
+      self._forward_checked(
+        self.pool.d,
+        lambda w: f"world {w}'s next initial state (pool slot {w}, episode {int(episode[w]) + offset})",
+        mask=slots,
+      )
     finally:
       self.m.opt.disableflags = flags
     self.task.observe(self.pool)
@@ -626,6 +658,8 @@ class World:
       self.pool_stale.zero_()
       self.counters.zero_()
       self.sticky_overflow.zero_()
+      self.overflow_resets.zero_()
+      self._overflow_resets_warned = 0
       self.done.zero_()
       self.terminated.zero_()
       self.truncated.zero_()
@@ -639,22 +673,47 @@ class World:
     self._steps_since_sync = 0
 
   def sync(self) -> dict[str, int]:
-    """The host's look at the worlds: refills used pool slots, raises on buffer overflow.
+    """The host's look at the worlds: refills used pool slots, raises on buffer overflow
+    (on_overflow="raise") or warns of the worlds it reset (on_overflow="reset").
 
     Returns:
-      Counters since the last `reset`: bad-state resets, solver iteration-limit hits, and
-      pool reuses (a world that reset twice between two syncs).
+      `stats()`.
     """
     with wp.ScopedDevice(self.device):
       self._refill_pool(self.pool_stale, 1)
       self.pool_stale.zero_()
       self.check_overflow()
+      self._warn_overflow_resets()
     self._steps_since_sync = 0
     return self.stats()
 
   def stats(self) -> dict[str, int]:
+    """Counters since the last `reset`: bad-state resets, world-steps that hit a solver
+    iteration limit, pool reuses (a world that reset twice between two syncs), and episodes
+    ended because a step overflowed a buffer (`on_overflow="reset"`)."""
     c = self.counters.numpy()
-    return {"bad_resets": int(c[0]), "iteration_limit_hits": int(c[1]), "pool_reuses": int(c[2])}
+    return {
+      "bad_resets": int(c[0]),
+      "iteration_limit_hits": int(c[1]),
+      "pool_reuses": int(c[2]),
+      "overflow_resets": int(self.overflow_resets.numpy().sum()),
+    }
+
+  def _warn_overflow_resets(self) -> None:
+    per_world = self.overflow_resets.numpy()
+    total = int(per_world.sum())
+    if total <= self._overflow_resets_warned:
+      return
+    worlds = np.flatnonzero(per_world)
+    warnings.warn(
+      f"task {self.spec.name!r}: {total - self._overflow_resets_warned} step(s) overflowed a contact or "
+      f"constraint buffer (nconmax={self.nconmax}, njmax={self.njmax}) since the last warning; those "
+      f"worlds (first: {worlds[:5].tolist()}) ended their episode as truncated and reset "
+      f"({total} since reset). Raise World(..., nconmax=..., njmax=...) to keep such states.",
+      RuntimeWarning,
+      stacklevel=3,
+    )
+    self._overflow_resets_warned = total
 
   def check_overflow(self) -> None:
     """Raises if any world overflowed a contact or constraint buffer since the last check."""
@@ -716,11 +775,19 @@ class World:
 
     `restore(state, arange(N))` restores everything; `restore(state, where(mask, src, -1))`
     copies one saved world into many. A `forward` on all worlds follows, so the next step
-    starts exactly as it would have from the saved state.
+    starts exactly as it would have from the saved state. If that `forward` needs more
+    contacts or constraint rows than the buffers hold, `OverflowError_` names the state and
+    the buffer to grow (the rows that did not fit would otherwise be dropped without a word).
     """
+    if isinstance(index, torch.Tensor):
+      index = index.detach().cpu().numpy()
+    host_index = index.numpy() if isinstance(index, wp.array) else np.asarray(index, dtype=np.int64)
+    self._restore(state, index, lambda w: f"saved world {int(host_index[w])} (restored into world {w})")
+
+  def _restore(self, state: WorldState, index, label, keep_sensors: bool = True) -> None:
+    """`restore`; `label(w)` names the state world w took, for an overflow error. With
+    `keep_sensors=False` every world keeps the sensors its `forward` computed."""
     with wp.ScopedDevice(self.device):
-      if isinstance(index, torch.Tensor):
-        index = index.detach().cpu().numpy()
       if not isinstance(index, wp.array):
         index = wp.array(np.asarray(index, dtype=np.int32), dtype=int)
       if index.shape[0] != self.nworld:
@@ -737,8 +804,8 @@ class World:
       wp.launch(_index_to_mask, dim=self.nworld, inputs=[index], outputs=[mask])
       d = self.d
       wp.copy(self._sensor_saved, d.sensordata)
-      mjw.forward(self.m, d)
-      if self.mjm.nsensordata:
+      self._forward_checked(d, label, mask=mask)
+      if self.mjm.nsensordata and keep_sensors:
         wp.launch(
           _select_sensors,
           dim=(self.nworld, self.mjm.nsensordata),
@@ -747,6 +814,52 @@ class World:
         )
       self.task.observe(self)
       wp.copy(self.final_obs, self.obs)
+
+  def _forward_checked(self, d, label, mask: wp.array | None = None) -> None:
+    """`mjw.forward(m, d)`, then raises if it did not fit the contact or constraint buffers.
+
+    mujoco_warp keeps counting rows and contacts past its buffers (`nefc`, `nacon`,
+    `ncollision` go on growing while the rows that did not fit are dropped), but flags the
+    row and contact overflows in `d.overflow` only inside a step, so a bare `forward` is
+    checked here, on the host.
+
+    Args:
+      d: the Data (the world's or the pool's).
+      label: world index -> a name of the state it holds, for the message.
+      mask: (nworld,) bool, the worlds that took a new state (None: all); the others only
+        recompute what they had.
+    """
+    d.overflow.zero_()  # the worlds' earlier bits went into sticky_overflow at their step's end
+    mjw.forward(self.m, d)
+    nefc = d.nefc.numpy()
+    bits = d.overflow.numpy() & int(BUFFER_OVERFLOW)
+    nacon, ncollision = int(d.nacon.numpy()[0]), int(d.ncollision.numpy()[0])
+    naconmax = int(d.naconmax)
+    over_rows = (nefc > self.njmax) | ((bits & int(mjw.OverflowType.NJMAX_NNZ)) != 0)
+    if mask is not None:
+      over_rows &= mask.numpy()
+    problems = []
+    if over_rows.any():
+      worlds = np.flatnonzero(over_rows)
+      names = "; ".join(f"{label(int(w))}: {int(nefc[w])} rows" for w in worlds[:5])
+      problems.append(
+        f"{worlds.size} state(s) need more constraint rows than njmax={self.njmax} ({names}); "
+        f"raise njmax to at least {int(nefc[worlds].max())}"
+      )
+    ccd_bits = int(mjw.OverflowType.CCD | mjw.OverflowType.EPA_HORIZON)
+    if nacon > naconmax or ncollision > naconmax or (bits & ccd_bits).any():
+      # The contact buffer is shared by all worlds: the count is per batch, not per state.
+      need = -(-max(nacon, ncollision) // self.nworld)
+      problems.append(
+        f"the {self.nworld} states together make {max(nacon, ncollision)} contact candidates, over "
+        f"naconmax={naconmax} (nconmax={self.nconmax} per world); raise nconmax to at least {need}"
+      )
+    if problems:
+      raise OverflowError_(
+        f"task {self.spec.name!r}: loading a state would drop constraints. "
+        + " ".join(p + "." for p in problems)
+        + " World(..., nconmax=..., njmax=...) or the task's defaults in bitterwarp.tasks."
+      )
 
   def _resume_arrays(self) -> dict[str, wp.array]:
     """Arrays a resumed world needs beyond `save()`: outputs, the pool, counters."""
@@ -762,6 +875,7 @@ class World:
       "pool_stale": self.pool_stale,
       "counters": self.counters,
       "sticky_overflow": self.sticky_overflow,
+      "overflow_resets": self.overflow_resets,
     }
     # The pool side of every reset pair: mocap and the task's episode buffers.
     arrays.update({f"pool_pair_{i}": src for i, (src, _) in enumerate(self._reset_pairs)})
@@ -840,17 +954,24 @@ class World:
       )
       self.restore(ws, np.arange(self.nworld))
       dst = self._resume_arrays()
-      if set(dst) != set(sd["extra"]):
+      extra = dict(sd["extra"])
+      # A checkpoint from before the overflow-reset counter: none had happened.
+      extra.setdefault("overflow_resets", np.zeros(self.nworld, dtype=np.int32))
+      if set(dst) != set(extra):
         raise ValueError(f"checkpoint world buffers {sorted(sd['extra'])} != {sorted(dst)}")
       for k, a in dst.items():
         if a.size:
-          wp.copy(a, wp.array(sd["extra"][k], dtype=a.dtype))
+          wp.copy(a, wp.array(extra[k], dtype=a.dtype))
+      self._overflow_resets_warned = int(self.overflow_resets.numpy().sum())
     self._steps_since_sync = int(sd["steps_since_sync"])
 
   def load_mujoco_states(self, datas: list[mujoco.MjData]) -> None:
     """Sets world i to C MuJoCo state `datas[i]` (qpos, qvel, act, ctrl, warm start, sensors).
 
-    The parity tests use this to step both simulators from the same state.
+    The parity tests use this to step both simulators from the same state. The sensors are
+    copied from `datas` (the next step's lagging acceleration-stage sensors start as C's);
+    `set_states` computes them instead. Raises `OverflowError_` naming `datas[i]` if a state
+    needs more contacts or constraint rows than the buffers hold.
     """
     if len(datas) != self.nworld:
       raise ValueError(f"need {self.nworld} MjData, got {len(datas)}")
@@ -859,6 +980,12 @@ class World:
     for i, dat in enumerate(datas):
       for k in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "sensordata"):
         src = getattr(dat, k)
+        if src.shape != host[k][i].shape:
+          raise ValueError(
+            f"datas[{i}].{k} has {src.size} entries, task {self.spec.name!r} expects "
+            f"{host[k][i].size} (nq={self.mjm.nq}, nv={self.mjm.nv}, na={self.mjm.na}, nu={self.mjm.nu}): "
+            f"a state of another model"
+          )
         if src.size:
           host[k][i] = src
       host["time"][i] = dat.time
@@ -868,7 +995,100 @@ class World:
       host["steps"][i] = 0
     with wp.ScopedDevice(self.device):
       loaded = WorldState({k: wp.array(v, dtype=state.arrays[k].dtype) for k, v in host.items()})
-    self.restore(loaded, np.arange(self.nworld))
+    self._restore(loaded, np.arange(self.nworld), lambda w: f"datas[{w}]")
+
+  def set_states(
+    self,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    act: np.ndarray | None = None,
+    ctrl: np.ndarray | None = None,
+    time: np.ndarray | None = None,
+    *,
+    actions: np.ndarray | None = None,
+    mocap_pos: np.ndarray | None = None,
+    mocap_quat: np.ndarray | None = None,
+    qacc_warmstart: np.ndarray | None = None,
+    task_state: dict[str, np.ndarray] | None = None,
+  ) -> None:
+    """Puts physical states into the worlds and evaluates them with bitterwarp's own physics.
+
+    World i takes row i of every array. A `forward` follows (C MuJoCo's `mj_forward` at each
+    state, with its ctrl: every sensor, acceleration-stage ones included, is computed at the
+    state), then the task's observation and reward kernels: read them from `obs` and `reward`
+    (or `torch.obs`, `torch.reward`). Episode counters restart (steps = 0); the next `step`
+    continues from these states. No C `MjData` is needed; `load_mujoco_states` copies C's.
+
+    Args:
+      qpos: (N, nq) joint positions.
+      qvel: (N, nv) joint velocities.
+      act: (N, na) actuator activations; default 0.
+      ctrl: (N, nu) controls; default 0. A task without its own action mapping (DMC) also
+        takes them as the actions its reward reads.
+      time: (N,) simulation time; default 0.
+      actions: (N, act_dim) the actions the reward reads (MetaWorld's grip effort); default:
+        ctrl for DMC tasks, 0 otherwise.
+      mocap_pos, mocap_quat: (N, nmocap, 3) / (N, nmocap, 4); default: the worlds' current.
+      qacc_warmstart: (N, nv) the solver's warm start; default 0 (it moves the next step's
+        solution only within the solver's tolerance).
+      task_state: the task's own per-world buffers by name (`task.state_arrays`), each with a
+        leading world dimension; unnamed ones keep their current values. MetaWorld's episode
+        buffers: `mw_goal` (N, 3) the goal (`_target_pos`); `mw_obj_init` (N, 3) the object's
+        start (`obj_init_pos`); `mw_prev_frame` (N, 18) the frame the observation stacks
+        (`_prev_obs`; at a reset it is the current frame); `mw_rand_vec` (N, nrand) the
+        episode's random vector; `mw_ep` (N, k) the task's own episode constants (its
+        `EP_FIELDS`, e.g. stick-pull's stick start). The hand start (`hand_init_pos`,
+        `init_tcp`) is one constant per task, not a per-world buffer.
+
+    Raises:
+      ValueError: an array of the wrong shape (the message names the expected one, with the
+        model's nq/nv/na/nu), or an unknown `task_state` name.
+      OverflowError_: a state needs more contacts or constraint rows than the buffers hold.
+    """
+    n, mjm = self.nworld, self.mjm
+    state = self.save()
+    host = {k: a.numpy().copy() for k, a in state.arrays.items()}
+    sizes = f"nq={mjm.nq}, nv={mjm.nv}, na={mjm.na}, nu={mjm.nu}, nmocap={mjm.nmocap}"
+
+    def put(name: str, value, key: str | None = None) -> None:
+      key = key or name
+      want = host[key].shape
+      arr = np.asarray(value, dtype=np.float64 if host[key].dtype.kind == "f" else host[key].dtype)
+      if arr.shape != want:
+        raise ValueError(
+          f"task {self.spec.name!r}: {name} has shape {arr.shape}, expected {want} ({n} worlds; {sizes})"
+        )
+      host[key] = arr.astype(host[key].dtype)
+
+    put("qpos", qpos)
+    put("qvel", qvel)
+    zeros = {k: np.zeros_like(host[k]) for k in ("act", "ctrl", "time", "qacc_warmstart")}
+    for name, value in (("act", act), ("ctrl", ctrl), ("time", time), ("qacc_warmstart", qacc_warmstart)):
+      put(name, zeros[name] if value is None else value)
+    if mocap_pos is not None:
+      put("mocap_pos", np.asarray(mocap_pos).reshape(n, -1, 3) if mjm.nmocap else mocap_pos)
+    if mocap_quat is not None:
+      put("mocap_quat", np.asarray(mocap_quat).reshape(n, -1, 4) if mjm.nmocap else mocap_quat)
+    own = set(self.task.state_arrays(self))
+    for name, value in (task_state or {}).items():
+      if name not in own:
+        raise ValueError(f"task {self.spec.name!r} has no per-world buffer {name!r}; it has {sorted(own)}")
+      put(f"task_state[{name!r}]", value, key=name)
+    host["steps"][:] = 0
+    if actions is None:
+      own_mapping = getattr(self.task, "action_range", None) is not None
+      actions = np.zeros(self.actions.shape) if own_mapping else host["ctrl"]
+    acts = np.asarray(actions, dtype=np.float32)
+    if acts.shape != tuple(self.actions.shape):
+      raise ValueError(
+        f"task {self.spec.name!r}: actions has shape {acts.shape}, expected {tuple(self.actions.shape)}"
+      )
+    with wp.ScopedDevice(self.device):
+      loaded = WorldState({k: wp.array(v, dtype=state.arrays[k].dtype) for k, v in host.items()})
+      # A state given as arrays has no sensors of its own: it keeps those its forward computes.
+      self._restore(loaded, np.arange(n), lambda w: f"state {w}", keep_sensors=False)
+      self.actions.assign(acts)
+      self.task.reward(self)
 
 
 def _seeds_of(sd: dict) -> np.ndarray:

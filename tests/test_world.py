@@ -132,13 +132,53 @@ def test_non_finite_action_does_not_poison(device):
 
 def test_overflow_raises_clear_error():
   # hopper with room for one constraint row: the first ground contact overflows.
-  w = World(tasks.make("hopper-hop"), 2, device="cpu", seed=0, njmax=1, nconmax=1, sync_every=10)
+  w = World(
+    tasks.make("hopper-hop"), 2, device="cpu", seed=0, njmax=1, nconmax=1, sync_every=10, on_overflow="raise"
+  )
   with pytest.raises(OverflowError_) as e:
     for _ in range(200):
       w.random_actions()
       w.step()
   msg = str(e.value)
   assert "hopper-hop" in msg and "njmax" in msg and "nconmax=1" in msg
+
+
+def test_overflow_resets_world_as_truncated():
+  """on_overflow="reset" (the default): a step that overflows njmax ends that world's episode as
+  truncated (not terminated) and resets it; stats() counts it, the next sync() warns, and the
+  strict check finds nothing left to raise. (njmax=3: hopper's reset states here have no contact,
+  its first floor contacts need more rows.)"""
+  w = World(tasks.make("hopper-hop"), 2, device="cpu", seed=0, njmax=3, sync_every=1000, capture=False)
+  for _ in range(100):
+    before = w.overflow_resets.numpy().copy()
+    w.random_actions()
+    w.step()
+    hit = w.overflow_resets.numpy() > before
+    if hit.any():
+      break
+  else:
+    pytest.fail("no overflow in 100 steps with njmax=3")
+  assert w.torch.truncated.numpy()[hit].all() and w.torch.done.numpy()[hit].all()
+  assert not w.torch.terminated.numpy()[hit].any()
+  assert (w.torch.steps.numpy()[hit] == 0).all() and (w.torch.episode.numpy()[hit] == 1).all()
+  assert w.stats()["overflow_resets"] == int(hit.sum())
+  with pytest.warns(RuntimeWarning, match="overflowed a contact or constraint buffer"):
+    w.sync()
+  w.check_overflow()  # the policy handled the overflow: nothing for the strict check
+
+
+def test_restore_overflow_names_state_and_buffer():
+  """A saved state that needs more rows than the restoring world's njmax raises, naming both."""
+  big = World(tasks.make("hopper-hop"), 2, device="cpu", seed=0, capture=False)
+  for _ in range(40):  # hopper falls onto the floor: contact rows
+    big.random_actions()
+    big.step()
+  assert (big.d.nefc.numpy() > 2).all()
+  small = World(tasks.make("hopper-hop"), 2, device="cpu", seed=0, njmax=2, capture=False)
+  with pytest.raises(OverflowError_) as e:
+    small.restore(big.save(), np.array([1, -1]))
+  msg = str(e.value)
+  assert "saved world 1" in msg and "njmax=2" in msg and "hopper-hop" in msg
 
 
 def test_save_restore_round_trip_bit_exact():
