@@ -758,6 +758,8 @@ class Trainer:
     host = {k: v.detach().float().cpu().numpy() for k, v in values.items()}
     env_steps = self.env_steps()
     wall = time.perf_counter() - t0
+    # Training episodes each agent's worlds ended on a buffer overflow (World on_overflow="reset").
+    overflow_resets = self.world.overflow_resets.numpy()
     new_rows = []
     for p, (c, s) in enumerate(self.agent_list):
       stopped = bool(self.stopped[p])
@@ -773,6 +775,7 @@ class Trainer:
         "env_steps": int(env_steps[p]),
         "updates": int(self.stopped_updates[p] if stopped else self.n_updates),
         "stopped": stopped,
+        "overflow_resets": int(overflow_resets[p * self.E : (p + 1) * self.E].sum()),
       }
       for k in sorted(host):
         row[k] = float("nan") if stopped else float(host[k][p])
@@ -926,6 +929,7 @@ class Trainer:
       "env_steps",
       "updates",
       "stopped",
+      "overflow_resets",
       "eval_seconds",
     }
     vals = {}
