@@ -216,7 +216,7 @@ def check_one_step(
   ref_obs, ref_rew = np.stack(ref_obs), np.array(ref_rew)
   ncon_before, ncon_end, sub_c = map(np.array, (ncon_before, ncon_end, sub_c))
 
-  world = World(task, n, device="cpu", seed=0, capture=False, **(world_kwargs or {}))
+  world = World(task, n, device="cpu", seed=0, capture=False, on_overflow="raise", **(world_kwargs or {}))
   world.load_mujoco_states(states)
   import torch
 
@@ -315,7 +315,7 @@ def bootstrap_diff_ci(a: np.ndarray, b: np.ndarray, alpha: float = 0.01, n: int 
 
 def random_returns_world(task, episodes: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Returns, lengths and truncation flags of `episodes` uniform-random episodes (one per world)."""
-  world = World(task, episodes, device="cpu", seed=seed)
+  world = World(task, episodes, device="cpu", seed=seed, on_overflow="raise")
   ret = np.zeros(episodes)
   length = np.zeros(episodes, dtype=int)
   finished = np.zeros(episodes, dtype=bool)

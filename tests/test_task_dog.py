@@ -129,7 +129,7 @@ def test_reward_factors(name):
 
 
 def _returns_world(task, episodes: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
-  world = World(task, episodes, device="cpu", seed=1, episode_len=steps)
+  world = World(task, episodes, device="cpu", seed=1, episode_len=steps, on_overflow="raise")
   ret = np.zeros(episodes)
   for _ in range(steps):
     world.random_actions()

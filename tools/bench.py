@@ -192,7 +192,8 @@ def bench_world(task_name: str, nworld: int, device: wp.Device, cfg: Config) -> 
   """Env step, raw mjw.step and pool refill of one task at one world count."""
   steps = cfg.steps or (CUDA_STEPS if device.is_cuda else CPU_STEPS)
   task = task_registry.make(task_name)
-  world = world_lib.World(task, nworld, device=device.alias, seed=cfg.seed)
+  # on_overflow="raise": overflowing worlds are counted below, not reset mid-measurement.
+  world = world_lib.World(task, nworld, device=device.alias, seed=cfg.seed, on_overflow="raise")
   # The periodic sync is timed on its own below; keep it out of the step loop.
   sync_every = world.sync_every
   world.sync_every = 1 << 62

@@ -41,7 +41,9 @@ class Args:
 
 def stress(name: str, episodes: int, device: str, sample_every: int, seed: int) -> dict:
   """Runs the episodes and returns the maxima seen and the overflow outcome."""
-  world = World(task_registry.make(name), episodes, device=device, seed=seed, sync_every=100)
+  world = World(
+    task_registry.make(name), episodes, device=device, seed=seed, sync_every=100, on_overflow="raise"
+  )
   counts = wp.zeros(episodes, dtype=int, device=world.device)
   max_nefc = max_ncon = 0
   t0 = time.perf_counter()
