@@ -396,6 +396,10 @@ class Buffers:
     rand_vec: the episode's random vector                                 (nworld, nrand)
     ep: the task's own episode constants (layout: the task's EP_FIELDS)   (nworld, max(nep, 1))
     is_reset: these are the pool's (reset observations)
+
+  A world's buffers are part of its saved state under the names of `arrays()` (`mw_goal`,
+  `mw_obj_init`, `mw_prev_frame`, `mw_rand_vec`, `mw_ep`); `World.set_states(...,
+  task_state={"mw_goal": ..., ...})` takes them by those names.
   """
 
   def __init__(self, nworld: int, nrand: int, nep: int, device, is_reset: bool):
