@@ -359,3 +359,13 @@ def test_worlds_of_two_seeds_in_one_world_step_as_two_worlds(name):
   assert both.episode.numpy().min() >= T // ep  # every world reset along the way
   with pytest.raises(ValueError, match="seeds"):
     World(task, 2, device="cpu", seeds=[1, 2, 3])
+
+
+def test_pool_refill_overflow_names_initial_state():
+  """A reset state that needs more rows than njmax raises at the refill that draws it, naming the
+  pool slot and episode (hopper's randomized starts sometimes touch the floor: 8 rows > 3)."""
+  w = World(tasks.make("hopper-hop"), 2, device="cpu", seed=0, njmax=3, sync_every=10, capture=False)
+  with pytest.raises(OverflowError_, match=r"next initial state \(pool slot \d, episode \d+\): \d+ rows"):
+    for _ in range(300):
+      w.random_actions()
+      w.step()
