@@ -784,6 +784,8 @@ class Trainer:
     env_steps = self.env_steps()
     nonfinite = self.nonfinite_actions()
     wall = time.perf_counter() - t0
+    # Training episodes each agent's worlds ended on a buffer overflow (World on_overflow="reset").
+    overflow_resets = self.world.overflow_resets.numpy()
     new_rows = []
     for p, (c, s) in enumerate(self.agent_list):
       stopped = bool(self.stopped[p])
@@ -801,6 +803,7 @@ class Trainer:
         "updates": int(self.stopped_updates[p] if stopped else self.n_updates),
         "stopped": stopped,
         "nonfinite_actions": int(nonfinite[p]),
+        "overflow_resets": int(overflow_resets[p * self.E : (p + 1) * self.E].sum()),
       }
       for k in sorted(host):
         row[k] = float("nan") if stopped else float(host[k][p])
@@ -960,6 +963,7 @@ class Trainer:
       "env_steps",
       "updates",
       "stopped",
+      "overflow_resets",
       "eval_seconds",
     }
     vals = {}
