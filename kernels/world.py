@@ -7,11 +7,20 @@ initial states, and the captured step. Everything it exposes to PyTorch is a zer
 
 Step order. dm_control's default `Physics.step` runs `mj_step2`, then `mj_step` for the remaining
 substeps, then `mj_step1` (the `mj_step2` finishes the `mj_step1` of the previous step's end, so
-the physics is n full steps). We run `mjw.step` n times, then `mjw.step1`, on every world: the
-same physics, plus one position/velocity pass per control step, which buys resets without a
-whole-batch `forward` (below). mujoco_warp's `step1` zeroes `sensordata`, while C MuJoCo keeps the
+the physics is n full steps; with RK4, as acrobot's, dm_control runs n `mj_step` and an
+`mj_step1`). The dm_control tasks (`task.split_step`) that do not use RK4 step exactly so:
+`mjw.step2`, n - 1 `mjw.step`, `mjw.step1`. The other tasks (MetaWorld, whose reference steps
+`mj_step` n times) run `mjw.step` n times, then `mjw.step1` for the observation: one
+position/velocity pass more. mujoco_warp's `step1` zeroes `sensordata`, while C MuJoCo keeps the
 acceleration-stage sensors of the last `mj_step2`; we save them before `step1` and put them back,
-so touch/force/accelerometer observations lag exactly as in dm_control.
+so touch/force/accelerometer observations lag exactly as in dm_control (and zero them again
+before a `step2`, whose touch sensors accumulate).
+
+A split step starts from the `step1` of the previous step's end, so a world that resets must hold
+its new state's `step1` results: the reset copies the whole per-world part of the pool's Data (its
+`forward` is a superset of `step1`) and moves the pool world's contacts into the world's contact
+list. Models with connect or weld equality constraints keep the n full steps: their position pass
+reads the previous velocity pass's `cvel`, which a split step would leave one substep older.
 
 Resets. mujoco_warp runs `forward` on every world, so a reset cannot be simulated for the
 resetting worlds alone, and mujoco_warp's passes allocate scratch memory, which CUDA forbids
@@ -19,8 +28,8 @@ inside a conditional graph node. So every reset is precomputed: a pool holds one
 per world in its own mujoco_warp Data, refilled outside the step at `sync()` points (sampling,
 rejection searches, then one `forward` as dm_control ends a reset, and the task's observation
 kernel). A reset inside the captured step is then a masked copy of qpos, qvel, act, sensordata
-and the observation from the pool: no branch, no pass over other worlds. The next step's first
-`mjw.step` recomputes every derived quantity from the copied state.
+and the observation from the pool (for a split step: of every per-world array and the world's
+contacts): no branch, no pass over other worlds.
 """
 
 from __future__ import annotations
@@ -309,6 +318,128 @@ def _copy_rows_masked(
     dst_out[worldid, i] = src_in[worldid, i]
 
 
+# Threads per world of the whole-world copies (a reset touches few worlds; rows are short).
+_COPY_LANES = 32
+
+
+@wp.kernel(enable_backward=False)
+def _zero_acc_sensors(
+  # Model:
+  is_acc: wp.array[bool],
+  # Data out:
+  sensordata_out: wp.array2d[float],
+):
+  """Clears the acceleration-stage sensors that `_keep_acc_sensors` kept, before a `step2`."""
+  worldid, i = wp.tid()
+  if is_acc[i]:
+    sensordata_out[worldid, i] = 0.0
+
+
+@wp.kernel(enable_backward=False)
+def _copy_world_rows(
+  # Data in:
+  reset_in: wp.array[bool],
+  src_ptr_in: wp.array[wp.uint64],
+  dst_ptr_in: wp.array[wp.uint64],
+  row_bytes_in: wp.array[int],
+):
+  """Row `worldid` of every per-world array of one Data into another's, for the masked worlds.
+
+  One launch for all of mujoco_warp's per-world arrays (about a hundred): array f is the
+  contiguous (nworld, row_bytes[f]) block at src_ptr[f] / dst_ptr[f]; rows of a multiple of 4
+  bytes move as 32-bit words, others as bytes.
+  """
+  worldid, lane = wp.tid()
+  if not reset_in[worldid]:
+    return
+  for f in range(src_ptr_in.shape[0]):
+    nbytes = row_bytes_in[f]
+    offset = wp.uint64(worldid) * wp.uint64(nbytes)
+    if nbytes % 4 == 0:
+      nword = nbytes // 4
+      src = wp.array(ptr=src_ptr_in[f] + offset, shape=(nword,), dtype=wp.int32)
+      dst = wp.array(ptr=dst_ptr_in[f] + offset, shape=(nword,), dtype=wp.int32)
+      for k in range(lane, nword, wp.static(_COPY_LANES)):
+        dst[k] = src[k]
+    else:
+      srcb = wp.array(ptr=src_ptr_in[f] + offset, shape=(nbytes,), dtype=wp.uint8)
+      dstb = wp.array(ptr=dst_ptr_in[f] + offset, shape=(nbytes,), dtype=wp.uint8)
+      for k in range(lane, nbytes, wp.static(_COPY_LANES)):
+        dstb[k] = srcb[k]
+
+
+@wp.kernel(enable_backward=False)
+def _drop_contacts(
+  # Data in:
+  reset_in: wp.array[bool],
+  nacon_in: wp.array[int],
+  contact_worldid_in: wp.array[int],
+  # Data out:
+  contact_dist_out: wp.array[float],
+  contact_includemargin_out: wp.array[float],
+  contact_type_out: wp.array[int],
+  contact_efc_address_out: wp.array2d[int],
+):
+  """Retires the contacts of the masked worlds: no constraint rows, no sensor, out of reach.
+
+  They keep their slots until the next collision pass rebuilds the list; every mujoco_warp
+  reader skips a contact without constraint rows or without the CONSTRAINT / SENSOR type bits.
+  """
+  conid = wp.tid()
+  if conid >= nacon_in[0] or not reset_in[contact_worldid_in[conid]]:
+    return
+  contact_dist_out[conid] = 1.0e10
+  contact_includemargin_out[conid] = 0.0
+  contact_type_out[conid] = 0
+  for k in range(contact_efc_address_out.shape[1]):
+    contact_efc_address_out[conid, k] = -1
+
+
+@wp.kernel(enable_backward=False)
+def _append_contacts(
+  # Data in:
+  reset_in: wp.array[bool],
+  pool_nacon_in: wp.array[int],
+  pool_contact_worldid_in: wp.array[int],
+  pool_contact_efc_address_in: wp.array2d[int],
+  naconmax: int,
+  src_ptr_in: wp.array[wp.uint64],
+  dst_ptr_in: wp.array[wp.uint64],
+  elem_words_in: wp.array[int],
+  overflow_bit: int,
+  # Data out:
+  nacon_out: wp.array[int],
+  efc_id_out: wp.array2d[int],
+  sticky_overflow_out: wp.array[int],
+):
+  """Appends the pool's contacts of the masked worlds to the world's contact list.
+
+  Contact field f is the contiguous (naconmax, elem_words[f]) block of 32-bit words at
+  src_ptr[f] / dst_ptr[f]. The copied constraint rows (`_copy_world_rows`) name their contact in
+  `efc.id`; those rows are pointed at the contact's new slot.
+  """
+  conid = wp.tid()
+  if conid >= pool_nacon_in[0]:
+    return
+  worldid = pool_contact_worldid_in[conid]
+  if not reset_in[worldid]:
+    return
+  newid = wp.atomic_add(nacon_out, 0, 1)
+  if newid >= naconmax:
+    wp.atomic_or(sticky_overflow_out, worldid, overflow_bit)
+    return
+  for f in range(src_ptr_in.shape[0]):
+    nword = elem_words_in[f]
+    src = wp.array(ptr=src_ptr_in[f] + wp.uint64(conid * nword * 4), shape=(nword,), dtype=wp.int32)
+    dst = wp.array(ptr=dst_ptr_in[f] + wp.uint64(newid * nword * 4), shape=(nword,), dtype=wp.int32)
+    for k in range(nword):
+      dst[k] = src[k]
+  for k in range(pool_contact_efc_address_in.shape[1]):
+    adr = pool_contact_efc_address_in[conid, k]
+    if adr >= 0:
+      efc_id_out[worldid, adr] = newid
+
+
 @wp.kernel(enable_backward=False)
 def _index_to_mask(index_in: wp.array[int], mask_out: wp.array[bool]):
   worldid = wp.tid()
@@ -352,6 +483,7 @@ class World:
     episode_len: int | None = None,
     rng_keys=None,
     seeds=None,
+    split_step: bool | None = None,
   ):
     """Builds the worlds and resets them all.
 
@@ -374,6 +506,10 @@ class World:
       seeds: per-world seeds of the random streams (N ints); default: `seed` for every world.
         Worlds of two seeds in one `World` (training and validation worlds, say) draw exactly
         what they would in two, and step in one pass.
+      split_step: step in dm_control's order (`step2`, n - 1 `step`, `step1`) rather than n
+        `step` and a `step1`; the same physics up to float rounding, one position/velocity pass
+        fewer. Default: the task's `split_step` (the dm_control tasks), unless the model has
+        connect or weld equality constraints (module docstring).
     """
     if nworld < 1:
       raise ValueError(f"nworld must be >= 1, got {nworld}")
@@ -390,6 +526,7 @@ class World:
     self.n_substeps = int(self.spec.n_substeps)
     self.mjm = task.mj_model()
     mjm = self.mjm
+    self.split_step = _split_step_default(task, mjm) if split_step is None else bool(split_step)
     n = nworld
     with wp.ScopedDevice(self.device):
       # put_model_kwargs(nworld=...): e.g. per-world `batch_sizes` for a model field that a task
@@ -444,6 +581,9 @@ class World:
       self.pool = _Pool(self, mjw.make_data(mjm, nworld=n, nconmax=self.nconmax, njmax=self.njmax))
       self.pool_qpos, self.pool_qvel, self.pool_act = self.pool.d.qpos, self.pool.d.qvel, self.pool.d.act
       self.pool_stale = wp.zeros(n, dtype=bool)
+      if self.split_step:
+        self._world_copy = _world_copy_tables(self.d, self.pool.d, n)
+        self._contact_copy = _contact_copy_tables(self.d, self.pool.d)
     self.torch = _TorchViews(self)
     self._graph = None
     self._capture = capture
@@ -489,8 +629,16 @@ class World:
     else:
       nu = self.mjm.nu
       wp.launch(_set_ctrl, dim=(self.nworld, nu), inputs=[self.ctrlrange, self.actions], outputs=[d.ctrl])
-    for _ in range(self.n_substeps):
-      mjw.step(m, d)
+    if self.split_step:
+      # d holds the previous step's step1 (or a reset's copy of the pool's forward).
+      if self.mjm.nsensordata:
+        wp.launch(_zero_acc_sensors, dim=(self.nworld, self.mjm.nsensordata), inputs=[self._is_acc], outputs=[d.sensordata])
+      mjw.step2(m, d)
+      for _ in range(self.n_substeps - 1):
+        mjw.step(m, d)
+    else:
+      for _ in range(self.n_substeps):
+        mjw.step(m, d)
     wp.launch(
       _check_state,
       dim=self.nworld,
@@ -543,6 +691,8 @@ class World:
   def _reset_masked(self, mask: wp.array) -> None:
     """Starts a new episode in the masked worlds from their pool slots (graph-safe)."""
     d, p = self.d, self.pool
+    if self.split_step:
+      self._copy_pool_worlds(mask)
     wp.launch(
       _load_initial,
       dim=self.nworld,
@@ -563,10 +713,47 @@ class World:
       ],
     )
     for src, dst in self._reset_pairs:
+      if self.split_step and dst.ptr in self._world_copy.dst_ptrs:
+        continue  # a Data array: `_copy_pool_worlds` moved it
       wp.launch(_copy_rows_masked, dim=dst.shape, inputs=[mask, src], outputs=[dst])
     hook = getattr(self.task, "on_reset", None)
     if hook is not None:
       hook(self, mask)
+
+  def _copy_pool_worlds(self, mask: wp.array) -> None:
+    """The masked worlds become their pool worlds, through the pool's `forward` (split step).
+
+    Every per-world array of the pool's Data moves in one launch; the worlds' contacts are
+    retired and the pool's appended, with their constraint rows re-pointed.
+    """
+    d, p = self.d, self.pool.d
+    wc, cc = self._world_copy, self._contact_copy
+    naconmax = d.contact.worldid.shape[0]
+    wp.launch(
+      _drop_contacts,
+      dim=naconmax,
+      inputs=[mask, d.nacon, d.contact.worldid],
+      outputs=[d.contact.dist, d.contact.includemargin, d.contact.type, d.contact.efc_address],
+    )
+    wp.launch(
+      _copy_world_rows, dim=(self.nworld, _COPY_LANES), inputs=[mask, wc.src_ptr, wc.dst_ptr, wc.row_bytes]
+    )
+    wp.launch(
+      _append_contacts,
+      dim=p.contact.worldid.shape[0],
+      inputs=[
+        mask,
+        p.nacon,
+        p.contact.worldid,
+        p.contact.efc_address,
+        naconmax,
+        cc.src_ptr,
+        cc.dst_ptr,
+        cc.row_bytes,
+        int(mjw.OverflowType.NARROWPHASE),
+      ],
+      outputs=[d.nacon, d.efc.id, self.sticky_overflow],
+    )
 
   def _collect_reset_pairs(self) -> list[tuple[wp.array, wp.array]]:
     """(pool, world) array pairs a reset copies beside the state: mocap, then the task's.
@@ -602,6 +789,10 @@ class World:
   def _refill_pool(self, slots: wp.array, offset: int) -> None:
     """New initial states for the pool slots in `slots`, then dm_control's reset `forward`."""
     self.task.sample_initial(self, slots, offset)
+    self._pool_forward()
+
+  def _pool_forward(self) -> None:
+    """dm_control's reset `forward` on every pool world, then the pool's observations."""
     # forward runs on every pool world; untouched slots recompute the same values. dm_control's
     # reset ends with Physics.after_reset: mj_forward with actuation disabled, so a reset
     # observation's acceleration-stage sensors carry no actuator force (dog starts with random
@@ -845,6 +1036,8 @@ class World:
       for k, a in dst.items():
         if a.size:
           wp.copy(a, wp.array(sd["extra"][k], dtype=a.dtype))
+      if self.split_step:
+        self._pool_forward()  # a split step's reset copies the pool's derived arrays too
     self._steps_since_sync = int(sd["steps_since_sync"])
 
   def load_mujoco_states(self, datas: list[mujoco.MjData]) -> None:
@@ -890,6 +1083,93 @@ def _rows(a: wp.array) -> wp.array:
   if scalar not in (wp.float32, wp.int32):
     raise TypeError(f"unsupported state dtype {a.dtype}; store per-world state as float or int")
   return wp.array(ptr=a.ptr, dtype=scalar, shape=(a.shape[0], max(k, 1)), device=a.device, copy=False)
+
+
+def _split_step_default(task, mjm: mujoco.MjModel) -> bool:
+  """The task's `split_step`, except for RK4 (dm_control itself then runs n `mj_step` and an
+  `mj_step1`: `Physics._step_with_up_to_date_position_velocity_locations`) and where
+  connect/weld equalities make the position pass read `cvel`."""
+  if not getattr(task, "split_step", False) or mjm.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
+    return False
+  eq = np.asarray(mjm.eq_type)
+  return not np.isin(eq, [mujoco.mjtEq.mjEQ_CONNECT, mujoco.mjtEq.mjEQ_WELD]).any()
+
+
+@dataclasses.dataclass
+class _CopyTable:
+  """Pointers and row sizes of array pairs for `_copy_world_rows` / `_append_contacts`.
+
+  Attributes:
+    src_ptr: source base addresses          (narray,)
+    dst_ptr: destination base addresses     (narray,)
+    row_bytes: bytes per row (per world) or 32-bit words per element (contacts)  (narray,)
+    dst_ptrs: the destination addresses, on the host
+    keep: the arrays, so that the addresses stay valid
+  """
+
+  src_ptr: wp.array
+  dst_ptr: wp.array
+  row_bytes: wp.array
+  dst_ptrs: set
+  keep: list
+
+
+def _data_arrays(data, prefix: str = "") -> dict[str, wp.array]:
+  """Every Warp array of a mujoco_warp Data (nested dataclasses: `efc.J`, `contact.dist`, ...)."""
+  out = {}
+  for f in dataclasses.fields(data):
+    v = getattr(data, f.name)
+    if isinstance(v, wp.array):
+      out[prefix + f.name] = v
+    elif dataclasses.is_dataclass(v):
+      out.update(_data_arrays(v, prefix + f.name + "."))
+  return out
+
+
+def _table(pairs: list[tuple[wp.array, wp.array, int]], device) -> _CopyTable:
+  src = [a.ptr for a, _, _ in pairs]
+  dst = [b.ptr for _, b, _ in pairs]
+  size = [k for _, _, k in pairs]
+  return _CopyTable(
+    wp.array(np.array(src, dtype=np.uint64), dtype=wp.uint64, device=device),
+    wp.array(np.array(dst, dtype=np.uint64), dtype=wp.uint64, device=device),
+    wp.array(np.array(size, dtype=np.int32), dtype=int, device=device),
+    set(dst),
+    [a for a, _, _ in pairs] + [b for _, b, _ in pairs],
+  )
+
+
+# Data arrays that are not per world even where their first dimension happens to be nworld.
+_GLOBAL_DATA = ("nacon", "ncollision")
+
+
+def _world_copy_tables(d, pool_d, nworld: int) -> _CopyTable:
+  """Every non-empty per-world array of `d` with its `pool_d` twin (contacts excluded)."""
+  dst, src = _data_arrays(d), _data_arrays(pool_d)
+  pairs = []
+  for name, a in dst.items():
+    if name.startswith("contact.") or name in _GLOBAL_DATA or a.size == 0 or a.shape[0] != nworld:
+      continue
+    b = src[name]
+    if not (a.is_contiguous and b.is_contiguous) or a.shape != b.shape or a.dtype != b.dtype:
+      raise ValueError(f"mujoco_warp Data.{name}: cannot copy per world ({a.shape}, {b.shape})")
+    pairs.append((b, a, int(a.size * wp.types.type_size_in_bytes(a.dtype) // nworld)))
+  return _table(pairs, d.qpos.device)
+
+
+def _contact_copy_tables(d, pool_d) -> _CopyTable:
+  """Every non-empty contact array of `pool_d` with its `d` twin, in 32-bit words per contact."""
+  dst, src = _data_arrays(d.contact), _data_arrays(pool_d.contact)
+  pairs = []
+  for name, a in dst.items():
+    if a.size == 0:
+      continue
+    b = src[name]
+    nbytes = a.size * wp.types.type_size_in_bytes(a.dtype) // a.shape[0]
+    if nbytes % 4 or not (a.is_contiguous and b.is_contiguous) or a.shape != b.shape:
+      raise ValueError(f"mujoco_warp Contact.{name}: cannot copy per contact ({a.shape}, {a.dtype})")
+    pairs.append((b, a, int(nbytes // 4)))
+  return _table(pairs, d.qpos.device)
 
 
 class _Pool:

@@ -52,6 +52,8 @@ class DMCTask(Task):
   FORCE_KEYS: dict[str, str] = {}
   NCONMAX: int = 16
   NJMAX: int = 64
+  # dm_control's step order: `mj_step2`, n - 1 `mj_step`, `mj_step1` (kernels/world.py).
+  split_step: bool = True
 
   def __init__(self, name: str, nconmax: int | None = None, njmax: int | None = None):
     self.env = reference_env(self.DOMAIN, self.TASK)
