@@ -78,8 +78,12 @@ def _tile_cholesky(nv: int):
 def factor_m(m: types.Model, d: types.Data, noslip_L: wp.array) -> None:
   """Writes the dense lower Cholesky factor of every world's M into noslip_L (nworld, nv, nv)."""
   dense = wp.empty((d.nworld, m.nv, m.nv), dtype=float)
-  wp.launch(_dense_m, dim=(d.nworld, m.nv, m.nv), inputs=[m.M_rownnz, m.M_rowadr, m.M_colind, d.M], outputs=[dense])
-  wp.launch_tiled(_tile_cholesky(m.nv), dim=[d.nworld], inputs=[dense], outputs=[noslip_L], block_dim=BLOCK_DIM)
+  wp.launch(
+    _dense_m, dim=(d.nworld, m.nv, m.nv), inputs=[m.M_rownnz, m.M_rowadr, m.M_colind, d.M], outputs=[dense]
+  )
+  wp.launch_tiled(
+    _tile_cholesky(m.nv), dim=[d.nworld], inputs=[dense], outputs=[noslip_L], block_dim=BLOCK_DIM
+  )
 
 
 def applies(m: types.Model) -> bool:
@@ -105,7 +109,9 @@ def noslip(m: types.Model, d: types.Data) -> None:
   inertia_scale = wp.empty((d.nworld,), dtype=float)
   sleep = False
 
-  wp.launch(solver._inertia_scale, dim=d.nworld, inputs=[m.nv, m.M_rownnz, m.M_rowadr, d.M], outputs=[inertia_scale])
+  wp.launch(
+    solver._inertia_scale, dim=d.nworld, inputs=[m.nv, m.M_rownnz, m.M_rowadr, d.M], outputs=[inertia_scale]
+  )
   factor_m(m, d, noslip_L)
   wp.launch(
     solver._noslip_minv_jt(m.is_sparse, sleep),

@@ -632,7 +632,12 @@ class World:
     if self.split_step:
       # d holds the previous step's step1 (or a reset's copy of the pool's forward).
       if self.mjm.nsensordata:
-        wp.launch(_zero_acc_sensors, dim=(self.nworld, self.mjm.nsensordata), inputs=[self._is_acc], outputs=[d.sensordata])
+        wp.launch(
+          _zero_acc_sensors,
+          dim=(self.nworld, self.mjm.nsensordata),
+          inputs=[self._is_acc],
+          outputs=[d.sensordata],
+        )
       mjw.step2(m, d)
       for _ in range(self.n_substeps - 1):
         mjw.step(m, d)

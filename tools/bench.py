@@ -50,6 +50,7 @@ import tyro
 import warp as wp
 
 from bitterwarp import tasks as task_registry
+from bitterwarp.kernels import noslip as noslip_lib
 from bitterwarp.kernels import world as world_lib
 
 CPU_NWORLDS = (1, 16, 64, 256)
@@ -81,6 +82,10 @@ class Config:
   """control steps per timed repeat of the CPU references"""
   seed: int = 0
   """seed of the worlds and of the random controls"""
+  noslip: tuple[str, ...] = ("mujoco_warp",)
+  """noslip passes to time, side by side: "mujoco_warp" (its own) and/or "tiled"
+  (`bitterwarp.kernels.noslip`, installed for the env, raw and physics columns alike); "tiled"
+  runs only for tasks where it applies (noslip_iterations > 0, nv >= noslip.MIN_NV)"""
   out: pathlib.Path | None = None
   """write the results as JSON to this path"""
 
@@ -408,20 +413,39 @@ def run(cfg: Config, argv: Sequence[str] | None = None, log: Callable[[str], Non
   if unknown:
     raise KeyError(f"unknown tasks {unknown}; valid tasks: {', '.join(task_registry.names())}")
   nworlds = list(cfg.nworlds) or list(CUDA_NWORLDS if device.is_cuda else CPU_NWORLDS)
+  bad = [v for v in cfg.noslip if v not in NOSLIP_VARIANTS]
+  if bad or not cfg.noslip:
+    raise ValueError(f"--noslip takes {' and/or '.join(NOSLIP_VARIANTS)}, got {list(cfg.noslip)}")
   log = log or (lambda s: print(s, file=sys.stderr, flush=True))
   result = {"env": environment(device, argv), "config": _jsonable(dataclasses.asdict(cfg)), "rows": []}
   result["reference"] = []
   for name in names:
+    variants = [v for v in cfg.noslip if v == "mujoco_warp" or _tiled_applies(name)]
     for n in nworlds:
-      t0 = time.perf_counter()
-      row = bench_world(name, n, device, cfg)
-      gc.collect()  # a World holds reference cycles; free its device memory before the next one
-      result["rows"].append(row)
-      rate = fmt(row["env_phys_steps_per_s"])
-      log(f"{name} nworld={n}: env {rate} phys steps/s ({time.perf_counter() - t0:.0f} s)")
+      for variant in variants:
+        t0 = time.perf_counter()
+        noslip_lib.install(variant == "tiled")
+        try:
+          row = bench_world(name, n, device, cfg)
+        finally:
+          noslip_lib.install(False)
+        row["noslip"] = variant
+        gc.collect()  # a World holds reference cycles; free its device memory before the next one
+        result["rows"].append(row)
+        rate = fmt(row["env_phys_steps_per_s"])
+        log(f"{name} nworld={n} noslip={variant}: env {rate} phys steps/s ({time.perf_counter() - t0:.0f} s)")
     if device.is_cpu and not cfg.skip_dm_control:
       result["reference"].append(bench_reference(name, cfg))
   return result
+
+
+NOSLIP_VARIANTS = ("mujoco_warp", "tiled")
+
+
+def _tiled_applies(name: str) -> bool:
+  """Whether the tiled noslip pass changes anything for the task's model."""
+  mjm = task_registry.make(name).mj_model()
+  return mjm.opt.noslip_iterations > 0 and mjm.nv >= noslip_lib.MIN_NV
 
 
 def _jsonable(d: dict) -> dict:
@@ -467,6 +491,8 @@ def markdown(result: dict) -> str:
   rows = []
   for r in result["rows"]:
     flag = " (overflow!)" if r["overflow_worlds"] or r["raw_overflow_worlds"] else ""
+    if r.get("noslip", "mujoco_warp") != "mujoco_warp":
+      flag = f" [noslip {r['noslip']}]" + flag
     rows.append(
       [
         r["task"] + flag,
