@@ -149,7 +149,8 @@ def dm_step_substeps(env, action: np.ndarray) -> tuple[float, np.ndarray, np.nda
 
 
 class _SubstepRecorder:
-  """Records (contacts, solver iterations) after every `mjw.step` the World runs on its Data.
+  """Records (contacts, solver iterations) after every `mjw.step` / `mjw.step2` the World runs on its
+  Data.
 
   Wraps `mujoco_warp.step` for the duration of one `World.step` (no graph capture), so the counts
   come from the World's own substeps, not from a replay. Contacts are those that make constraint
@@ -165,18 +166,22 @@ class _SubstepRecorder:
     return constraint_contacts_per_world(self.world.d, self._ncon).numpy().copy()
 
   def __enter__(self):
-    self._step = mjw.step
+    self._step, self._step2 = mjw.step, mjw.step2
 
-    def step(m, d):
-      self._step(m, d)
-      if d is self.world.d:
-        self.rows.append(np.stack([self.ncon(), d.solver_niter.numpy()], axis=-1))
+    def recorded(fn):
+      def step(m, d):
+        fn(m, d)
+        if d is self.world.d:
+          self.rows.append(np.stack([self.ncon(), d.solver_niter.numpy()], axis=-1))
 
-    mjw.step = step
+      return step
+
+    # A split step (World.split_step) starts with `mjw.step2`: a substep too.
+    mjw.step, mjw.step2 = recorded(self._step), recorded(self._step2)
     return self
 
   def __exit__(self, *exc):
-    mjw.step = self._step
+    mjw.step, mjw.step2 = self._step, self._step2
 
 
 def check_one_step(
