@@ -11,10 +11,15 @@ the physics is n full steps; with RK4, as acrobot's, dm_control runs n `mj_step`
 `mj_step1`). The dm_control tasks (`task.split_step`) that do not use RK4 step exactly so:
 `mjw.step2`, n - 1 `mjw.step`, `mjw.step1`. The other tasks (MetaWorld, whose reference steps
 `mj_step` n times) run `mjw.step` n times, then `mjw.step1` for the observation: one
-position/velocity pass more. mujoco_warp's `step1` zeroes `sensordata`, while C MuJoCo keeps the
-acceleration-stage sensors of the last `mj_step2`; we save them before `step1` and put them back,
-so touch/force/accelerometer observations lag exactly as in dm_control (and zero them again
-before a `step2`, whose touch sensors accumulate).
+position/velocity pass more. A task whose observation and reward read body and site poses only
+(`task.obs_pass = "kinematics"`: acrobot, cartpole, both RK4 and without sensors) gets
+`mjw.kinematics` there instead: the same values it reads, without the rest of `step1`, which the
+next step's first `mjw.step` recomputes anyway.
+
+mujoco_warp's `step1` zeroes `sensordata`, while C MuJoCo keeps the acceleration-stage sensors of
+the last `mj_step2`; we save them before `step1` and put them back, so touch/force/accelerometer
+observations lag exactly as in dm_control (and zero them again before a `step2`, whose touch
+sensors accumulate).
 
 A split step starts from the `step1` of the previous step's end, so a world that resets must hold
 its new state's `step1` results: the reset copies the whole per-world part of the pool's Data (its
@@ -527,6 +532,15 @@ class World:
     self.mjm = task.mj_model()
     mjm = self.mjm
     self.split_step = _split_step_default(task, mjm) if split_step is None else bool(split_step)
+    # What runs after the substeps for the observation: step1, or the pose pass alone.
+    self.obs_pass = str(getattr(task, "obs_pass", "step1"))
+    if self.obs_pass not in ("step1", "kinematics"):
+      raise ValueError(
+        f"task {self.spec.name!r}: obs_pass must be 'step1' or 'kinematics', got {self.obs_pass!r}"
+      )
+    if self.obs_pass == "kinematics" and (self.split_step or mjm.nsensordata):
+      # A split step starts from a full step1; sensors need step1's sensor passes.
+      self.obs_pass = "step1"
     n = nworld
     with wp.ScopedDevice(self.device):
       # put_model_kwargs(nworld=...): e.g. per-world `batch_sizes` for a model field that a task
@@ -650,7 +664,10 @@ class World:
       inputs=[self._qpos0, MAX_ABS_QVEL],
       outputs=[d.qpos, d.qvel, self.bad],
     )
-    self._step1_keep_acc_sensors()
+    if self.obs_pass == "kinematics":
+      mjw.kinematics(m, d)
+    else:
+      self._step1_keep_acc_sensors()
 
   def _step1_keep_acc_sensors(self) -> None:
     d = self.d

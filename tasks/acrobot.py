@@ -65,6 +65,8 @@ class Acrobot(DMCTask):
   DOMAIN = "acrobot"
   NCONMAX = 4  # constraints are disabled in acrobot.xml: no contacts, no constraint rows
   NJMAX = 8
+  # The observation (xmat, qvel) and the reward (site_xpos) need body and site poses only.
+  obs_pass = "kinematics"
 
   def __init__(self, name: str, task: str, **kw):
     self.TASK = task

@@ -92,6 +92,8 @@ class Cartpole(DMCTask):
   DOMAIN = "cartpole"
   NCONMAX = 4
   NJMAX = 16
+  # The observation and reward read qpos, qvel, ctrl and body poses (xmat) only.
+  obs_pass = "kinematics"
 
   def __init__(self, name: str, task: str, **kw):
     self.TASK = task

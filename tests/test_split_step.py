@@ -91,3 +91,24 @@ def test_split_step_resume_after_reset_bit_exact():
     for w in (a, b):
       w.step(_actions(100 + k, 2, 4))
     _assert_same(a, b)
+
+
+@pytest.mark.parametrize("name", ["acrobot-swingup", "cartpole-swingup"])
+def test_kinematics_obs_pass_equals_step1(name):
+  # acrobot and cartpole read poses only: the pose pass in place of step1 changes no output.
+  ref_task, new_task = tasks.make(name), tasks.make(name)
+  ref_task.obs_pass = "step1"
+  ref = World(ref_task, 3, seed=5, episode_len=4)
+  new = World(new_task, 3, seed=5, episode_len=4)
+  assert (ref.obs_pass, new.obs_pass) == ("step1", "kinematics")
+  nu = ref.actions.shape[1]
+  for k in range(11):
+    if k == 5:
+      wp.to_torch(ref.d.qvel)[1, 0] = float("nan")
+      wp.to_torch(new.d.qvel)[1, 0] = float("nan")
+    a = _actions(k, 3, nu)
+    ref.step(a)
+    new.step(a)
+    _assert_same(ref, new)
+    np.testing.assert_array_equal(new.d.xmat.numpy(), ref.d.xmat.numpy())
+    np.testing.assert_array_equal(new.d.site_xpos.numpy(), ref.d.site_xpos.numpy())
