@@ -333,3 +333,25 @@ def test_bench_baseline_processes_run_and_report(tmp_path, capsys):
   assert [r["seed"] for r in rows] == [0, 1]
   assert all(r["env_steps_per_s"] > 0 and r["finite"] for r in rows)
   assert "2 process(es) of cartpole-swingup" in capsys.readouterr().out
+
+
+def test_bench_noslip_variants_side_by_side(tmp_path, monkeypatch, capsys):
+  # cartpole runs no noslip pass; pretend the tiled one applies, to see the rows it adds.
+  monkeypatch.setattr(bench, "_tiled_applies", lambda name: True)
+  out = tmp_path / "bench.json"
+  argv = ["--tasks", TASK, "--nworlds", "2", "--steps", "1", "--repeats", "1", "--warmup", "1"]
+  argv += ["--device", "cpu", "--skip-dm-control", "--no-uncaptured", "--noslip", "mujoco_warp", "tiled"]
+  bench.main(argv + ["--out", str(out)])
+  rows = json.loads(out.read_text())["rows"]
+  assert [(r["task"], r["nworld"], r["noslip"]) for r in rows] == [
+    (TASK, 2, "mujoco_warp"),
+    (TASK, 2, "tiled"),
+  ]
+  assert all(_positive_finite(r["env_over_physics"]) for r in rows)
+  table = capsys.readouterr().out
+  assert sum(line.startswith(f"| {TASK} [noslip tiled] | 2 |") for line in table.splitlines()) == 1
+  from bitterwarp.kernels import noslip
+
+  assert not noslip.installed()  # put back after the tiled rows
+  with pytest.raises(SystemExit, match="--noslip takes"):
+    bench.main(argv[:-2] + ["--noslip", "fast"])

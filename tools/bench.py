@@ -20,6 +20,9 @@ For every task and world count it measures:
   `task.sample_initial` on all slots;
 - on the CPU, once per task: dm_control's `env.step` and raw `mujoco.mj_step` on the task's MjModel.
 
+`--noslip mujoco_warp tiled` times every task whose model runs a noslip pass (dog) twice, side by
+side: with mujoco_warp's own pass and with `bitterwarp.kernels.noslip`'s tiled factor.
+
 Every timed region is warmed up first (kernels compile on first use), fenced by
 `wp.synchronize_device`, repeated, and reported as the median.
 
@@ -538,7 +541,10 @@ def main(argv: Sequence[str] | None = None) -> None:
   wp.config.quiet = True
   wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
   cfg = tyro.cli(Config, args=argv, prog="bitterwarp-bench", description=__doc__.split("\n\n")[0])
-  result = run(cfg, argv)
+  try:
+    result = run(cfg, argv)
+  except ValueError as e:
+    raise SystemExit(f"bitterwarp-bench: {e}") from None
   print(markdown(result))
   if cfg.out is not None:
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
