@@ -28,6 +28,7 @@ How values were checked (2026-12-13, stored public copies, not the live papers):
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import itertools
 
 CRITIC_CHOICES = ("none", "cdq", "top", "gpl")
@@ -39,6 +40,10 @@ PLASTICITY_CHOICES = ("none", "res", "crelu", "sam", "redo")
 # as their default for the dormant fraction (and 0.1 in some figures); we log tau = 0.025. This is
 # the metric's threshold, not ReDo's recycling threshold (`RedoConfig.tau`, 0 for SAC).
 DORMANT_TAU = 0.025
+
+# Evaluation points a run's score averages (the study's report: the mean of the last 10); a run
+# with fewer is not scored.
+SCORE_POINTS = 10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -362,6 +367,34 @@ def stack_groups(cfgs: list[AgentConfig], stack: bool = True) -> list[list[int]]
   for i, c in enumerate(cfgs):
     groups.setdefault(stack_key(c) if stack else i, []).append(i)
   return list(groups.values())
+
+
+def is_pattern(name: str) -> bool:
+  """Whether a config name is an fnmatch pattern (`*`, `?` or `[`) rather than one name."""
+  return any(ch in name for ch in "*?[")
+
+
+def expand_names(patterns: list[str] | tuple[str, ...]) -> list[str]:
+  """Config names of a list of names and fnmatch patterns (e.g. '*+ln+*'), in order, without repeats.
+
+  Raises:
+    ValueError: a pattern matches none of the 80 names, or a name is invalid (its valid parts listed).
+  """
+  names = all_config_names()
+  out: list[str] = []
+  for pat in patterns:
+    pat = pat.strip()
+    if is_pattern(pat):
+      hit = [n for n in names if fnmatch.fnmatchcase(n, pat)]
+      if not hit:
+        raise ValueError(
+          f"config pattern {pat!r} matches none of the 80 configs (critic+network+plasticity, e.g. "
+          f"'*+ln+*'); `--list-configs` prints them"
+        )
+    else:
+      hit = [parse(pat).name]
+    out.extend(n for n in hit if n not in out)
+  return out
 
 
 def parse_many(names: list[str] | str) -> list[AgentConfig]:

@@ -69,6 +69,7 @@ import contextlib
 import dataclasses
 import functools
 import logging
+import signal
 import time
 from pathlib import Path
 
@@ -85,6 +86,8 @@ from bitterwarp.trainer.sac import Population
 
 log = logging.getLogger(__name__)
 
+_SAC = config.SACConfig()  # the study's SAC values: the one source of TrainConfig's copies below
+STUDY_REPLAY_RATIOS = (2, 16)  # the study's two replay ratios
 _VAL_COUNTER = 1 << 40  # behaviour noise of the validation worlds
 _VAL_SEED_OFFSET = 1 << 32  # validation replay sampling seeds: apart from the training replay's
 _BATCH_KEYS = ("obs", "action", "reward", "next_obs", "terminated")
@@ -147,10 +150,11 @@ class TrainConfig:
   task: str = "hopper-hop"
   """Task name (`bitterwarp.tasks.names()`)."""
   configs: tuple[str, ...] = ("none+none+none",)
-  """Agent configurations, `critic+network+plasticity` names (`--list-configs` prints all 80)."""
+  """Agent configurations, `critic+network+plasticity` names or fnmatch patterns such as '*+ln+res'
+  (expanded against the 80 names; `--list-configs` prints them)."""
   seeds: tuple[int, ...] = (0,)
   """Seeds; every config runs with every seed: P = len(configs) x len(seeds) agents."""
-  replay_ratio: int = 2
+  replay_ratio: int = _SAC.replay_ratio
   """RR: gradient updates per env step of an agent (the study: 2 and 16)."""
   total_steps: int = 1_000_000
   """Env steps per agent (the study: 1M)."""
@@ -160,7 +164,7 @@ class TrainConfig:
   """Env steps per agent between evaluation points (our choice; the study gives none)."""
   eval_episodes: int = 10
   """Deterministic evaluation episodes per agent and point (our choice)."""
-  random_steps: int = 10_000
+  random_steps: int = _SAC.random_steps
   """Initial uniform-random env steps per agent (the study: 10,000)."""
   replay_capacity: int = 1_000_000
   """Replay slots per agent; capped at what the run can write (total steps plus episode ends)."""
@@ -188,9 +192,9 @@ class TrainConfig:
   """Monte-Carlo rollouts per state (the study: 5)."""
   metric_batch: int = 1024
   """Transitions per agent for the TD-error, dormant, srank and gradient-norm metrics."""
-  hidden: tuple[int, ...] = (256, 256)
+  hidden: tuple[int, ...] = _SAC.hidden
   """Hidden widths of actor and critics (the study: 256, 256; anything else is a departure)."""
-  batch_size: int = 256
+  batch_size: int = _SAC.batch_size
   """Transitions per agent per update (the study: 256; anything else is a departure)."""
   episode_len: int = 0
   """Control steps per episode; 0: the task's time limit (anything else is a departure)."""
@@ -236,6 +240,8 @@ class TrainConfig:
   def __post_init__(self):
     # Accept "a,b" as well as separate values (tyro gives tuples; Python callers may give lists).
     names = tuple(s.strip() for c in _as_tuple(self.configs) for s in str(c).split(",") if s.strip())
+    if any(config.is_pattern(n) for n in names):
+      names = tuple(config.expand_names(list(names)))  # the run (and its checkpoint) holds the names
     object.__setattr__(self, "configs", names)
     object.__setattr__(self, "seeds", tuple(int(s) for s in _as_tuple(self.seeds)))
     object.__setattr__(self, "hidden", tuple(int(h) for h in _as_tuple(self.hidden)))
@@ -284,21 +290,17 @@ class TrainConfig:
     return [(c, s) for c in self.configs for s in self.seeds]
 
   def departures(self) -> list[str]:
-    """Settings that depart from the study, for the logs."""
+    """Settings that depart from the study, for the logs (the study's values: the field defaults)."""
     out = []
-    if self.worlds_per_agent != 1:
-      out.append(f"worlds_per_agent={self.worlds_per_agent} (study: 1)")
-    if self.hidden != (256, 256):
-      out.append(f"hidden={self.hidden} (study: (256, 256))")
-    if self.batch_size != 256:
-      out.append(f"batch_size={self.batch_size} (study: 256)")
-    if self.random_steps != 10_000:
-      out.append(f"random_steps={self.random_steps} (study: 10000)")
+    for f in ("worlds_per_agent", "hidden", "batch_size", "random_steps"):
+      study = _CONFIG_DEFAULTS[f]
+      if getattr(self, f) != study:
+        out.append(f"{f}={getattr(self, f)} (study: {study})")
     if self.episode_len:
       out.append(f"episode_len={self.episode_len} (study: the task's time limit)")
     if self.schedule_scale != 1.0:
       out.append(f"schedule_scale={self.schedule_scale} (study: 1; reset and ReDo intervals scaled)")
-    if self.replay_ratio not in (2, 16):
+    if self.replay_ratio not in STUDY_REPLAY_RATIOS:
       out.append(f"replay_ratio={self.replay_ratio} (study: 2 or 16)")
     if self.overlap_updates:
       out.append("overlap_updates (study: each update samples after the step's transition is stored)")
@@ -507,11 +509,35 @@ class Trainer:
     self.stream = None  # `use_own_stream`: set when running beside other trainers
     self.ckpt = checkpoint.CheckpointManager(self.out_dir / "checkpoints", keep=cfg.keep_checkpoints)
     self.resumed_from = None
+    self.purged = False  # every checkpoint was corrupt: the run starts again with a clean directory
+    self.stop_requested = 0  # a signal number: stop after this iteration, with a checkpoint
     if resume:
       found = self.ckpt.load_latest(map_location="cpu")
       if found is not None:
         self.load_state_dict(found[1])
         self.resumed_from = found[0]
+      elif self.ckpt.checkpoints():
+        self._purge_corrupt_run()
+
+  def _purge_corrupt_run(self) -> None:
+    """Every checkpoint failed its checks: say so, move them aside to checkpoints/corrupt/, and drop
+    the rows and TensorBoard events they stood for, so the restarted run logs every point once."""
+    bad = [p for _, p in self.ckpt.checkpoints()]
+    aside = self.ckpt.directory / "corrupt"
+    aside.mkdir(exist_ok=True)
+    for p in bad:
+      p.replace(aside / p.name)
+    (self.out_dir / runlog.PARQUET_NAME).unlink(missing_ok=True)
+    tb = self.out_dir / "tb"
+    if tb.is_dir():
+      for f in tb.glob("events.out.tfevents.*"):
+        f.unlink()
+    self.purged = True
+    log.warning(
+      "every checkpoint in %s is corrupt (%d file(s), moved to %s): the run starts again from env step 0, "
+      "with its earlier rows and TensorBoard events purged",
+      self.ckpt.directory, len(bad), aside,
+    )  # fmt: skip
 
   # -- counters ------------------------------------------------------------------------------
 
@@ -974,8 +1000,10 @@ class Trainer:
   def steps(self, until: int | None = None, deadline: float | None = None):
     """`run` as a generator: yields after every iteration; returns `run`'s summary."""
     cfg = self.cfg
+    # The checkpoint at step N follows every event logged at N: events of a killed run from N + 1 on
+    # are dropped, the evaluation point at N stays.
     logger = runlog.RunLogger(
-      self.out_dir, cfg.tensorboard, purge_step=self.steps_done if self.resumed_from else None
+      self.out_dir, cfg.tensorboard, purge_step=self.steps_done + 1 if self.resumed_from is not None else None
     )
     bar = None
     if cfg.progress:
@@ -988,6 +1016,8 @@ class Trainer:
         desc=f"{cfg.task} P={self.P}",
         dynamic_ncols=True,
       )
+      if self.steps_done < cfg.random_steps:
+        _random_phase_bar(bar)
     if self.steps_done == 0 and not self.rows:
       log.info("%s: %d agents x %d worlds; %s", cfg.task, self.P, self.E, self.replay.describe())
       for d in cfg.departures():
@@ -1008,6 +1038,8 @@ class Trainer:
         train_time += dt
         if policy and first_policy_s is None:
           first_policy_s = dt
+          if bar is not None:
+            _policy_phase_bar(bar)
         elif policy:
           policy_time, policy_iters = policy_time + dt, policy_iters + 1
         step = self.steps_done
@@ -1024,7 +1056,11 @@ class Trainer:
           while self.next_eval <= step:
             self.next_eval += cfg.eval_interval
         self._run_held_schedules()  # before the next iteration acts and before any checkpoint
-        stop = (until is not None and step >= until) or (deadline is not None and time.time() >= deadline)
+        stop = (
+          (until is not None and step >= until)
+          or (deadline is not None and time.time() >= deadline)
+          or bool(self.stop_requested)
+        )
         if step >= self.next_checkpoint or final or stop:
           self.save_checkpoint()
           while self.next_checkpoint <= step:
@@ -1052,9 +1088,50 @@ class Trainer:
       "first_policy_iteration_s": float("nan") if first_policy_s is None else first_policy_s,
       "fallbacks": self.fallbacks(),
       "stopped": [self.agent_list[p] for p in np.flatnonzero(self.stopped)],
-      "parquet": str(logger.parquet_path),
+      "interrupted": self.stop_requested,
+      "parquet": str(logger.parquet_path.resolve()),
       "rows": list(self.rows),
     }
+
+
+def _random_phase_bar(bar) -> None:
+  """The progress line during the random phase: no ETA, since the policy steps after it run at
+  another (far slower) rate than the random steps it would extrapolate."""
+  bar.bar_format = (
+    "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}, random phase: ETA after it{postfix}]"
+  )
+  bar.refresh()
+
+
+def _policy_phase_bar(bar) -> None:
+  """Back to tqdm's line, its rate (hence ETA) measured from the first policy step on."""
+  from tqdm.std import EMA
+
+  bar.bar_format = None
+  bar._ema_dn, bar._ema_dt, bar._ema_miniters = EMA(bar.smoothing), EMA(bar.smoothing), EMA(bar.smoothing)
+  bar.start_t = bar.last_print_t = bar._time()
+  bar.initial = bar.last_print_n = bar.n
+
+
+@contextlib.contextmanager
+def stop_on_signals(trainers, signals=(signal.SIGINT, signal.SIGTERM)):
+  """Within the block, SIGINT (Ctrl-C) and SIGTERM ask every trainer to stop at the end of its
+  iteration, after a checkpoint (`Trainer.stop_requested` holds the signal's number, and so does
+  the run summary's "interrupted"); a second signal raises KeyboardInterrupt at once.
+  Main thread only (Python's rule for signal handlers)."""
+
+  def handler(signum, frame):
+    if any(t.stop_requested for t in trainers):
+      raise KeyboardInterrupt
+    for t in trainers:
+      t.stop_requested = signum
+
+  old = {s: signal.signal(s, handler) for s in signals}
+  try:
+    yield
+  finally:
+    for s, h in old.items():
+      signal.signal(s, h)
 
 
 def run_together(trainers, until: int | None = None, deadline: float | None = None) -> list:
@@ -1120,6 +1197,7 @@ __all__ = [
   "load_world_state_dict",
   "resolve_device",
   "run_together",
+  "stop_on_signals",
   "train",
   "world_state_dict",
 ]

@@ -50,7 +50,6 @@ from __future__ import annotations
 import ast
 import contextlib
 import dataclasses
-import fnmatch
 import hashlib
 import inspect
 import io
@@ -232,25 +231,13 @@ def spec_from_dict(raw: dict, where: str = "spec") -> SweepSpec:
 
 
 def expand_configs(patterns: Sequence[str]) -> list[str]:
-  """Config names of a list of names and fnmatch patterns, in order, without repeats."""
-  names = config.all_config_names()
-  out: list[str] = []
-  for pat in patterns:
-    pat = pat.strip()
-    if any(ch in pat for ch in "*?["):
-      hit = [n for n in names if fnmatch.fnmatchcase(n, pat)]
-      if not hit:
-        raise SpecError(
-          f"config pattern {pat!r} matches none of the 80 configs (critic+network+plasticity, e.g. "
-          f"'*+ln+*'); `bitterwarp-sweep --list-configs` prints them"
-        )
-    else:
-      try:
-        hit = [config.parse(pat).name]
-      except ValueError as exc:
-        raise SpecError(f"{exc}; `bitterwarp-sweep --list-configs` prints the 80 names") from None
-    out.extend(n for n in hit if n not in out)
-  return out
+  """Config names of a list of names and fnmatch patterns, in order, without repeats
+  (`config.expand_names`, raising `SpecError`)."""
+  try:
+    return config.expand_names(list(patterns))
+  except ValueError as exc:
+    hint = "" if "--list-configs" in str(exc) else "; `bitterwarp-sweep --list-configs` prints the 80 names"
+    raise SpecError(f"{exc}{hint}") from None
 
 
 def train_config(spec: SweepSpec, task: str, rr: int, configs: Sequence[str], seeds: Sequence[int]):
