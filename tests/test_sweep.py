@@ -66,7 +66,7 @@ def spec_file(tmp_path_factory):
 
 def _cmd(spec_file, out, *extra):
   base = [sys.executable, "-m", "bitterwarp.tools.sweep", "--spec", str(spec_file), "--out", str(out)]
-  return [*base, "--no-progress", *extra]
+  return [*base, "--no-progress", "--allow-few-evals", *extra]
 
 
 def _run(cmd, log_path, timeout=420):
@@ -132,7 +132,10 @@ def _spec(**kw):
     (dict(tasks=("cheetah-run",)), r"unknown task 'cheetah-run'; valid tasks: .*hopper-hop"),
     (dict(seeds=(0, 0)), r"seeds repeats a value"),
     (dict(replay_ratios=(0,)), r"replay ratio 0 must be a positive int"),
-    (dict(steps=10), r"no agent would make a single update; raise --steps or lower --loop.random-steps"),
+    (
+      dict(steps=10),
+      r"no agent would make a single update; raise --total-steps or lower --loop.random-steps",
+    ),
     (dict(loop={"device": "cuda:1"}), r"use auto, cpu or cuda"),
     (dict(loop={"overest_states": 20}), r"loop settings: overest_states \(20\) must be <= eval_episodes"),
     (dict(max_pop=-1), r"max_pop must be >= 0"),
@@ -161,7 +164,7 @@ def test_spec_file_keys_checked(tmp_path):
 def test_cli_spec_error_exits_2_and_builds_nothing(tmp_path, capsys):
   out = tmp_path / "never"
   rc = sweep_cli.main(
-    ["--configs", "*+ln+*", "none+xx+none", "--tasks", "cartpole-swingup", "--out", str(out)]
+    ["--configs", "*+ln+*", "none+xx+none", "--task", "cartpole-swingup", "--out", str(out)]
   )
   assert rc == 2
   err = capsys.readouterr().err

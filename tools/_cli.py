@@ -62,7 +62,7 @@ def quiet_start() -> None:
       wp.init()
 
 
-def check_device(device: str) -> None:
+def check_device(device: str, flag: str = "--device") -> None:
   """Raises `CliError` for a CUDA device that torch or Warp cannot see here."""
   if not device.startswith("cuda"):
     return
@@ -76,7 +76,7 @@ def check_device(device: str) -> None:
   if ":" in device:
     k = int(device.split(":", 1)[1])
     if k >= torch.cuda.device_count():
-      raise CliError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
+      raise CliError(f"{flag} {device}: only {torch.cuda.device_count()} CUDA device(s) here")
 
 
 def device_line(device: str) -> str:
@@ -102,7 +102,7 @@ def check_eval_points(total_steps: int, eval_interval: int, flags: str, allowed:
   """Raises `CliError` when a run gives fewer evaluation points than the report scores."""
   from bitterwarp.trainer.config import SCORE_POINTS
 
-  points = total_steps // eval_interval
+  points = -(-total_steps // eval_interval)  # every interval, and the last step
   if points < SCORE_POINTS and not allowed:
     raise CliError(
       f"{flags} give {points} evaluation point(s) per agent; the report scores the mean of the last "

@@ -1,16 +1,19 @@
-"""bitterwarp-sweep: run the study grid (configs x tasks x replay ratios x seeds) to completion, resumably.
+"""Run the study grid (configs x tasks x replay ratios x seeds) to completion, resumably.
 
     bitterwarp-sweep --spec grid.toml --out runs/study              # local: one worker per GPU (or CPU)
-    bitterwarp-sweep --spec grid.toml --out runs/study --dry-run    # the populations it would run
-    bitterwarp-sweep --configs '*+ln+*' none+none+none --tasks hopper-hop --rr 2 16 --seeds 0 1 2 \\
-        --steps 1000000 --eval-interval 10000 --out runs/ln
+    bitterwarp-sweep --spec grid.toml --out runs/study --dry-run    # populations, memory, estimated time
+    bitterwarp-sweep --configs '*+ln+*' none+none+none --task hopper-hop --replay-ratio 2 16 \\
+        --seeds 0 1 2 --total-steps 1000000 --eval-interval 10000 --out runs/ln
     bitterwarp-sweep --spec grid.toml --out runs/study --backend ray --ray-address auto   # a Ray cluster
     bitterwarp-sweep --out runs/study --status                       # the ledger, per population
     bitterwarp-report runs/study/results --out report/               # the study's figures
 
-Everything is checked before any compute (names, patterns, sizes, the ledger's settings). Rerunning
-the same command resumes: finished runs are kept, interrupted populations continue from their last
-checkpoint, failed ones retry up to --max-retries times. Flags override the spec file's values.
+A spec or --task is required. Everything is checked before any compute (names, patterns, sizes,
+the ledger's settings). Rerunning the same command resumes: finished runs are kept, interrupted
+populations continue from their last checkpoint (Ctrl-C or SIGTERM makes the workers write one
+first), failed ones retry up to --max-retries times. Flags override the spec file's values; the
+flags carry bitterwarp-train's names (--task, --replay-ratio, --total-steps); the old --tasks,
+--rr and --steps still work for a release, with a warning.
 The spec is TOML: the grid keys at the top level, loop settings (TrainConfig fields) under [loop]:
 
     configs = ["none+none+none", "cdq+ln+res", "*+sn+*"]
@@ -35,20 +38,63 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import shlex
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
+from bitterwarp.tools import _cli
 from bitterwarp.trainer import sweep
 from bitterwarp.trainer.config import all_config_names
+
+PROG = "bitterwarp-sweep"
+# The old flag names of the grid, kept for a release (a warning line each time).
+DEPRECATED = {
+  "--tasks": "--task",
+  "--rr": "--replay-ratio",
+  "--replay-ratios": "--replay-ratio",
+  "--steps": "--total-steps",
+}
+
+# Measured rates for `--dry-run`'s time estimate: docs/benchmarks.md, "Training loop at the study's
+# sizes (NVIDIA H100 80GB HBM3, 2026-12-21)", `tools/bench_loop.py` on hopper-hop, hidden 256-256,
+# batch 256, one world per agent, val_every 1, strict float32, the loop's default (eager) update.
+# P -> (ms per iteration besides the updates, ms of RR 2's two updates).
+H100_ITERATION_MS = {10: (4.811 - 2.644, 2.644), 640: (81.51 - 76.14, 76.14)}
+H100_RANDOM_ITERATION_MS = 1.85  # a random-phase iteration at P = 10 (run A's one-off costs)
+H100_EVAL_POINT_S = 6.1  # one evaluation point (10 episodes, 5 x 5 overestimation rollouts), P = 10
+
+
+def _interpolate(P: int) -> tuple[float, float]:
+  (p0, (r0, u0)), (p1, (r1, u1)) = sorted(H100_ITERATION_MS.items())
+  f = (P - p0) / (p1 - p0)
+  return r0 + f * (r1 - r0), u0 + f * (u1 - u0)
+
+
+def estimate_seconds(plan: sweep.PopulationPlan, spec: sweep.SweepSpec) -> float:
+  """A population's time on one H100 from the measured rates above (linear in P between the two
+  measured sizes, updates in proportion to RR, evaluation points at the P = 10 figure)."""
+  lp = spec.loop
+  rest, updates = _interpolate(plan.n_agents)
+  iters = -(-spec.steps // lp.worlds_per_agent)
+  random_iters = min(-(-lp.random_steps // lp.worlds_per_agent), iters)
+  policy_ms = max(rest, 0.1) + max(updates, 0.1) * plan.replay_ratio * lp.worlds_per_agent / 2
+  random_ms = H100_RANDOM_ITERATION_MS * max(rest, 0.1) / H100_ITERATION_MS[10][0]
+  points = -(-spec.steps // spec.eval_interval)
+  return (random_iters * random_ms + (iters - random_iters) * policy_ms) / 1e3 + points * H100_EVAL_POINT_S
+
+
+def _fmt_s(s: float) -> str:
+  return f"{s / 3600:.1f} h" if s >= 3600 else f"{s / 60:.1f} min" if s >= 60 else f"{s:.0f} s"
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
   grid: Annotated[sweep.SweepSpec, tyro.conf.arg(name="")] = sweep.SweepSpec()
-  """The grid (defaults: one config, cartpole-swingup, 3 seeds; pass the study's values)."""
+  """The grid (no task by default: --spec or --task names them)."""
   spec: Path | None = None
   """TOML grid spec; its values become the defaults of the grid and loop flags."""
   out: Path = Path("runs/sweep")
@@ -80,6 +126,49 @@ class Args:
   """Print the ledger at --out (populations, status, attempts, failures, step) and exit."""
   list_configs: bool = False
   """Print the 80 config names, one a line, and exit."""
+  allow_few_evals: bool = False
+  """Allow fewer evaluation points per run than the report scores (10): a probe, not a study."""
+
+
+class _Terminated(Exception):
+  """SIGTERM reached the driver."""
+
+
+def _raise_terminated(signum, frame):
+  raise _Terminated
+
+
+def _check_args(args: Args) -> None:
+  """One-line errors for values tyro's types let through."""
+  for name, low in (("workers", 0), ("corun", 1), ("max_retries", 0), ("threads", 0), ("ray_num_cpus", 0)):
+    v = getattr(args, name)
+    if v < low:
+      raise _cli.CliError(f"--{name.replace('_', '-')} must be >= {low}, got {v}")
+  if args.stop_after < 0:
+    raise _cli.CliError(f"--stop-after must be >= 0 (0: no limit), got {args.stop_after}")
+  _cli.check_out_dir(args.out, "--out")
+
+
+def _dry_run(args: Args) -> None:
+  runs, plans, warnings = sweep.plan(args.grid, args.out, max(args.workers, 1))
+  for w in warnings:
+    print(f"warning: {w}")
+  print(f"{len(runs)} runs; {len(runs) - sum(p.n_agents for p in plans)} already in the ledger at {args.out}")
+  print(f"{len(plans)} new population(s):")
+  total_s = 0.0
+  for p in plans:
+    mem = p.n_agents * (sweep.agent_bytes(args.grid, p.task) + sweep.learner_bytes(args.grid, p.task))
+    t = estimate_seconds(p, args.grid)
+    total_s += t
+    print(
+      f"  {p.task} rr{p.replay_ratio} P={p.n_agents}: configs {', '.join(p.configs)}; seeds {list(p.seeds)}; "
+      f"memory {sweep.fmt_bytes(mem)}; about {_fmt_s(t)} on one H100"
+    )
+  if plans:
+    print(
+      f"about {_fmt_s(total_s)} on one H100 for all, one population after another (estimates from the "
+      f"H100 rates of docs/benchmarks.md, 2026-12-21, hopper-hop at 256-256; other tasks and sizes differ)"
+    )
 
 
 def _spec_arg(argv: list[str]) -> str | None:
@@ -96,38 +185,50 @@ def main(argv: list[str] | None = None) -> int:
   if "--list-configs" in argv:
     print("\n".join(all_config_names()))
     return 0
+  argv = _cli.rename_deprecated(argv, DEPRECATED, PROG)
   default = Args()
   try:
     path = _spec_arg(argv)
     if path:
       default = Args(grid=sweep.load_spec(path), spec=Path(path))
   except sweep.SpecError as exc:
-    print(f"bitterwarp-sweep: error: {exc}", file=sys.stderr)
+    print(f"{PROG}: error: {exc}", file=sys.stderr)
     return 2
   try:
-    args = tyro.cli(Args, args=argv, default=default, prog="bitterwarp-sweep")
-  except ValueError as exc:  # TrainConfig-level checks of the loop settings
-    print(f"bitterwarp-sweep: error: {exc}", file=sys.stderr)
+    args = tyro.cli(Args, args=argv, default=default, prog=PROG, description=__doc__)
+    _check_args(args)
+  except ValueError as exc:  # TrainConfig-level checks of the loop settings, and ours
+    print(f"{PROG}: error: {exc}", file=sys.stderr)
     return 2
   if args.status:
     if not (args.out / sweep.LEDGER_NAME).is_file():
-      print(f"bitterwarp-sweep: error: no ledger in {args.out}", file=sys.stderr)
+      print(f"{PROG}: error: no ledger in {args.out}", file=sys.stderr)
       return 2
     print(sweep.status_table(args.out))
     return 0
+  if not args.grid.tasks:
+    print(
+      f"usage: {PROG} --spec FILE [--out DIR] | {PROG} --task NAME ... [--configs ...] [--out DIR]",
+      file=sys.stderr,
+    )
+    print(f"{PROG}: error: give a spec (--spec grid.toml) or the tasks (--task NAME ...); --help tells more")
+    return 2
+  try:
+    g = args.grid
+    _cli.check_eval_points(
+      g.steps, g.eval_interval, "--total-steps and --eval-interval", args.allow_few_evals
+    )
+    _cli.check_device(g.loop.device, "--loop.device")
+  except ValueError as exc:
+    print(f"{PROG}: error: {exc}", file=sys.stderr)
+    return 2
+  _cli.quiet_start()
   logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+  resume = shlex.join([PROG, *argv])
+  old_term = signal.signal(signal.SIGTERM, _raise_terminated)
   try:
     if args.dry_run:
-      runs, plans, warnings = sweep.plan(args.grid, args.out, max(args.workers, 1))
-      for w in warnings:
-        print(f"warning: {w}")
-      print(
-        f"{len(runs)} runs; {len(runs) - sum(p.n_agents for p in plans)} already in the ledger at {args.out}"
-      )
-      print(f"{len(plans)} new population(s):")
-      for p in plans:
-        configs = ", ".join(p.configs)
-        print(f"  {p.task} rr{p.replay_ratio} P={p.n_agents}: configs {configs}; seeds {list(p.seeds)}")
+      _dry_run(args)
       return 0
     summary = sweep.run_sweep(
       args.grid,
@@ -143,15 +244,20 @@ def main(argv: list[str] | None = None) -> int:
       stop_after=args.stop_after,
     )
   except sweep.SpecError as exc:
-    print(f"bitterwarp-sweep: error: {exc}", file=sys.stderr)
+    print(f"{PROG}: error: {exc}", file=sys.stderr)
     return 2
-  except KeyboardInterrupt:
-    print("bitterwarp-sweep: interrupted; rerun the same command to resume", file=sys.stderr)
-    return 130
+  except (KeyboardInterrupt, _Terminated) as exc:
+    name = "SIGTERM" if isinstance(exc, _Terminated) else "SIGINT"
+    print(
+      f"{PROG}: {name}: running populations checkpointed and stopped; resume with: {resume}", file=sys.stderr
+    )
+    return 143 if name == "SIGTERM" else 130
+  finally:
+    signal.signal(signal.SIGTERM, old_term)
   r = summary.runs
   print(
     f"runs: {r['done']} done, {r['failed']} failed, {r['pending'] + r['running']} left, in "
-    f"{summary.populations} population(s), {summary.wall_s:.1f} s; results: {summary.results}"
+    f"{summary.populations} population(s), {summary.wall_s:.1f} s; results: {summary.results.resolve()}"
   )
   for pop_id, err in summary.failed:
     first = (err or "").strip().splitlines()[:1]

@@ -1114,15 +1114,30 @@ def _policy_phase_bar(bar) -> None:
 
 
 @contextlib.contextmanager
-def stop_on_signals(trainers, signals=(signal.SIGINT, signal.SIGTERM)):
+def stop_on_signals(trainers, signals=(signal.SIGINT, signal.SIGTERM), force_on_second: bool = True):
   """Within the block, SIGINT (Ctrl-C) and SIGTERM ask every trainer to stop at the end of its
   iteration, after a checkpoint (`Trainer.stop_requested` holds the signal's number, and so does
-  the run summary's "interrupted"); a second signal raises KeyboardInterrupt at once.
-  Main thread only (Python's rule for signal handlers)."""
+  the run summary's "interrupted").
+
+  Args:
+    trainers: the trainers to stop.
+    signals: the signals caught.
+    force_on_second: a second signal raises KeyboardInterrupt at once (a user's second Ctrl-C);
+      False: later signals change nothing (a worker that its driver also terminates).
+
+  Outside the main thread (where Python allows no handler) the block runs without one.
+  """
+  import threading
+
+  if threading.current_thread() is not threading.main_thread():
+    yield
+    return
 
   def handler(signum, frame):
     if any(t.stop_requested for t in trainers):
-      raise KeyboardInterrupt
+      if force_on_second:
+        raise KeyboardInterrupt
+      return
     for t in trainers:
       t.stop_requested = signum
 

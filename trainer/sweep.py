@@ -149,13 +149,15 @@ class SweepSpec:
 
   configs: tuple[str, ...] = ("none+none+none",)
   """Config names or fnmatch patterns (e.g. '*+ln+*', 'cdq+*+res'), expanded against the 80 names."""
-  tasks: tuple[str, ...] = ("cartpole-swingup",)
-  """Task names (bitterwarp.tasks.names())."""
-  replay_ratios: Annotated[tuple[int, ...], tyro.conf.arg(aliases=("--rr",))] = (2,)
+  # The flags carry the loop's names (--task, --replay-ratio, --total-steps, as bitterwarp-train's);
+  # the TOML keys keep the spec's own.
+  tasks: Annotated[tuple[str, ...], tyro.conf.arg(name="task")] = ()
+  """Task names (bitterwarp.tasks.names()); none by default: a spec or --task names them."""
+  replay_ratios: Annotated[tuple[int, ...], tyro.conf.arg(name="replay_ratio")] = (2,)
   """Replay ratios (the study: 2 and 16)."""
   seeds: tuple[int, ...] = (0, 1, 2)
   """Seeds; every config runs on every task and RR with every seed."""
-  steps: int = 1_000_000
+  steps: Annotated[int, tyro.conf.arg(name="total_steps")] = 1_000_000
   """Env steps per agent (the study: 1M)."""
   eval_interval: int = 10_000
   """Env steps per agent between evaluation points (the report's score needs at least 10)."""
@@ -260,7 +262,7 @@ def validate(spec: SweepSpec) -> tuple[list[Run], list[str]]:
   if not configs:
     raise SpecError("no configs given: pass --configs NAME_OR_PATTERN ...")
   if not spec.tasks:
-    raise SpecError("no tasks given: pass --tasks NAME ...")
+    raise SpecError("no tasks given: pass --task NAME ... (or a spec's tasks = [...])")
   valid = tasks.names()
   for t in spec.tasks:
     if t not in valid:
@@ -283,7 +285,7 @@ def validate(spec: SweepSpec) -> tuple[list[Run], list[str]]:
   if spec.loop.random_steps >= spec.steps:
     raise SpecError(
       f"loop.random_steps ({spec.loop.random_steps}) >= steps ({spec.steps}): no agent would make a "
-      f"single update; raise --steps or lower --loop.random-steps"
+      f"single update; raise --total-steps or lower --loop.random-steps"
     )
   if spec.max_pop < 0:
     raise SpecError(f"max_pop must be >= 0 (0: no cap), got {spec.max_pop}")
@@ -301,11 +303,12 @@ def validate(spec: SweepSpec) -> tuple[list[Run], list[str]]:
   except ValueError as exc:
     raise SpecError(f"loop settings: {exc}") from None
   warnings = []
-  points = -(-spec.steps // spec.eval_interval)
-  if points < 10:
+  points = -(-spec.steps // spec.eval_interval)  # every interval, and the last step
+  if points < config.SCORE_POINTS:
     warnings.append(
-      f"{points} evaluation point(s) per run: the report's score (mean of the last 10) needs at least 10; "
-      f"lower eval_interval to at most {spec.steps // 10} for it"
+      f"{points} evaluation point(s) per run: the report's score (mean of the last {config.SCORE_POINTS}) "
+      f"needs at least {config.SCORE_POINTS}; lower eval_interval to at most "
+      f"{max(spec.steps // config.SCORE_POINTS, 1)} for it"
     )
   runs = [
     Run(t, c, rr, s) for t in spec.tasks for rr in spec.replay_ratios for c in configs for s in spec.seeds
@@ -378,6 +381,31 @@ def agent_bytes(spec: SweepSpec, task: str) -> int:
   return (cap + val_cap) * bytes_per_transition(ts.obs_dim, ts.act_dim)
 
 
+def learner_bytes(spec: SweepSpec, task: str) -> int:
+  """An estimate of one agent's learner memory: actor and both critics with gradients and Adam's two
+  moments, the target critics, and the activations of the largest batch (update or metrics)."""
+  ts = tasks.make(task).spec
+  h = list(spec.loop.hidden)
+
+  def mlp(n_in: int, n_out: int) -> int:
+    sizes = [n_in, *h, n_out]
+    return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+
+  actor, critic = mlp(ts.obs_dim, 2 * ts.act_dim), mlp(ts.obs_dim + ts.act_dim, 1)
+  params = 4 * actor + 4 * 2 * critic + 2 * critic  # (param, grad, 2 moments); targets: params only
+  batch = max(spec.loop.batch_size, spec.loop.metric_batch)
+  activations = 12 * batch * sum(h)  # online and target critics, actor, backward: about 12 passes
+  return 4 * (params + activations)
+
+
+def fmt_bytes(n: float) -> str:
+  """Bytes in the unit that shows them (kB to TB, 3 significant digits)."""
+  for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+    if n >= size:
+      return f"{n / size:.3g} {unit}"
+  return f"{int(n)} B"
+
+
 def _chunks(items: Sequence, size: int) -> list[tuple]:
   """Splits items into ceil(len / size) chunks of near-equal length, in order."""
   n = -(-len(items) // size)
@@ -421,15 +449,16 @@ def pack(runs: Sequence[Run], spec: SweepSpec, device_bytes: int) -> list[Popula
   per_agent = {}
   for (task, rr), by_config in groups.items():
     if task not in per_agent:
-      per_agent[task] = agent_bytes(spec, task)
+      per_agent[task] = (agent_bytes(spec, task), learner_bytes(spec, task))
+    replay, learner = per_agent[task]
     usable = int(device_bytes * spec.memory_fraction)
-    fit = usable // per_agent[task]
+    fit = usable // (replay + learner)
     if fit < 1:
       raise SpecError(
-        f"one agent's replay on {task} needs {per_agent[task] / 1e9:.2f} GB, more than the "
-        f"{usable / 1e9:.2f} GB planned per device ({spec.memory_fraction:.0%} of "
-        f"{device_bytes / 1e9:.2f} GB); "
-        f"lower --loop.replay-capacity, or raise --memory-gb or --memory-fraction"
+        f"one agent on {task} needs {fmt_bytes(replay + learner)} (replay {fmt_bytes(replay)}, networks, "
+        f"optimizer and activations about {fmt_bytes(learner)}), more than the {fmt_bytes(usable)} planned "
+        f"per device ({spec.memory_fraction:.0%} of {fmt_bytes(device_bytes)}); lower --loop.hidden or "
+        f"--loop.replay-capacity, or raise --memory-gb or --memory-fraction"
       )
     cap = min(fit, spec.max_pop) if spec.max_pop else fit
     # Configs with the same seed set form one rectangle (usually all of them).
@@ -776,7 +805,7 @@ def read_attempts(pop_dir: str | os.PathLike) -> list[dict]:
 class _DirLock:
   """An exclusive, non-blocking flock on a file; released when the holder exits, however it exits."""
 
-  def __init__(self, path: Path):
+  def __init__(self, path: Path, record: bool = True):
     import fcntl
 
     self.path = path
@@ -787,8 +816,9 @@ class _DirLock:
       os.close(self.fd)
       self.fd = None
       raise
-    os.ftruncate(self.fd, 0)
-    os.write(self.fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
+    if record:  # the holder's pid and host, for whoever finds the lock taken
+      os.ftruncate(self.fd, 0)
+      os.write(self.fd, f"{os.getpid()} {socket.gethostname()}\n".encode())
 
   def release(self) -> None:
     if self.fd is not None:
@@ -896,12 +926,14 @@ def _open_population(task: dict, directory: Path, threads: int):
     stale = sorted(p.name for p in ck.glob(".*.tmp")) if ck.is_dir() else []
     cfg = TrainConfig(**task["train_config"], out_dir=str(run_dir), name=task["pop_id"])
     handler = _CorruptLog()
-    ck_log = logging.getLogger(checkpoint.__name__)
-    ck_log.addHandler(handler)
+    loggers = [logging.getLogger(checkpoint.__name__), logging.getLogger("bitterwarp.trainer.loop")]
+    for lg in loggers:
+      lg.addHandler(handler)
     try:
       trainer = Trainer(cfg)
     finally:
-      ck_log.removeHandler(handler)
+      for lg in loggers:
+        lg.removeHandler(handler)
   except BaseException:
     lock.release()
     raise
@@ -940,6 +972,26 @@ class StoppedAtDeadline(RuntimeError):
   """The sweep's deadline (`task["stop_at"]`) came first; the population checkpointed and stopped."""
 
 
+class StoppedBySignal(StoppedAtDeadline):
+  """SIGINT or SIGTERM reached the worker; the population checkpointed and stopped."""
+
+  def __init__(self, signum: int, step: int):
+    self.signum = signum
+    super().__init__(
+      f"{signal.Signals(signum).name} at env step {step}: checkpoint written; rerun the bitterwarp-sweep "
+      f"command to resume"
+    )
+
+
+def _stopped(summary: dict, total_steps: int) -> StoppedAtDeadline | None:
+  """Why a run ended before its last step (a signal or the deadline), or None if it finished."""
+  if summary["env_steps"] >= total_steps:
+    return None
+  if summary.get("interrupted"):
+    return StoppedBySignal(summary["interrupted"], summary["env_steps"])
+  return StoppedAtDeadline(f"stopped at env step {summary['env_steps']} (the sweep's deadline)")
+
+
 def run_population(task: dict, directory: str | os.PathLike, threads: int = 1) -> tuple[bytes, dict]:
   """Trains (or resumes) one population to the end; returns its results as Parquet bytes and info.
 
@@ -949,11 +1001,15 @@ def run_population(task: dict, directory: str | os.PathLike, threads: int = 1) -
     directory: the population's directory (the loop runs in its run/ subfolder).
     threads: torch CPU threads (0 keeps torch's default).
   """
+  from bitterwarp.trainer.loop import stop_on_signals
+
   lock, trainer, attempt = _open_population(task, Path(directory), threads)
   try:
-    summary = trainer.run(deadline=task.get("stop_at"))
-    if summary["env_steps"] < trainer.cfg.total_steps:
-      raise StoppedAtDeadline(f"stopped at env step {summary['env_steps']} (the sweep's deadline)")
+    with stop_on_signals([trainer], force_on_second=False):
+      summary = trainer.run(deadline=task.get("stop_at"))
+    stopped = _stopped(summary, trainer.cfg.total_steps)
+    if stopped is not None:
+      raise stopped
     return _population_result(task, trainer, summary, attempt)
   finally:
     lock.release()
@@ -967,7 +1023,7 @@ def run_populations(tasks_: Sequence[dict], directories: Sequence[Path], threads
   run's checkpoint) gets its exception and the others run. Raises `PopulationBusy` (holding
   nothing) if any directory is held by another live process.
   """
-  from bitterwarp.trainer.loop import run_together
+  from bitterwarp.trainer.loop import run_together, stop_on_signals
 
   out: list = [None] * len(tasks_)
   opened: dict[int, tuple] = {}
@@ -985,12 +1041,14 @@ def run_populations(tasks_: Sequence[dict], directories: Sequence[Path], threads
     raise
   try:
     deadline = min((t["stop_at"] for t in tasks_ if t.get("stop_at")), default=None)
-    summaries = run_together([tr for _, tr, _ in opened.values()], deadline=deadline)
+    trainers = [tr for _, tr, _ in opened.values()]
+    with stop_on_signals(trainers, force_on_second=False):
+      summaries = run_together(trainers, deadline=deadline)
     for (k, (_, trainer, attempt)), summary in zip(opened.items(), summaries, strict=True):
       if isinstance(summary, BaseException):
         out[k] = summary
-      elif summary["env_steps"] < trainer.cfg.total_steps:
-        out[k] = StoppedAtDeadline(f"stopped at env step {summary['env_steps']} (the sweep's deadline)")
+      elif _stopped(summary, trainer.cfg.total_steps) is not None:
+        out[k] = _stopped(summary, trainer.cfg.total_steps)
       else:
         try:
           out[k] = _population_result(tasks_[k], trainer, summary, attempt)
@@ -1016,6 +1074,9 @@ def _write_outcome(directory: Path, outcome) -> int:
   """Writes one population's outcome files; returns its exit code (0, EXIT_STOPPED or 3)."""
   if isinstance(outcome, StoppedAtDeadline):
     _write_atomic(directory / "stopped.json", json.dumps({"reason": str(outcome)}).encode())
+    if isinstance(outcome, StoppedBySignal):
+      print(f"population {directory.name}: {outcome}", file=sys.stderr)
+      return 128 + outcome.signum
     return EXIT_STOPPED
   if isinstance(outcome, BaseException):
     tb = "".join(traceback.format_exception(outcome))
@@ -1190,14 +1251,14 @@ class LocalBackend:
     return Outcome(pop_id, False, error=err)
 
   def close(self) -> None:
-    """Stops running workers (SIGTERM, then SIGKILL after 10 s)."""
+    """Stops running workers: SIGTERM (each writes a checkpoint, then exits), SIGKILL after 60 s."""
     for proc, _, _ in self.procs.values():
       with contextlib.suppress(ProcessLookupError):
         proc.terminate()
     t0 = time.monotonic()
     for proc, _, logf in self.procs.values():
       try:
-        proc.wait(timeout=max(10 - (time.monotonic() - t0), 0.1))
+        proc.wait(timeout=max(60 - (time.monotonic() - t0), 0.1))
       except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
@@ -1469,6 +1530,7 @@ def run_sweep(
       return n
 
     bar = _Progress(progress, total, steps_done())
+    attempts_seen: dict[str, int] = {}
     busy_until: dict[str, float] = {}
     stop_at = time.time() + stop_after if stop_after > 0 else None
     while True:
@@ -1484,7 +1546,10 @@ def run_sweep(
         for pop_id, _, _ in bundle:
           led.start(pop_id, f"{socket.gethostname()}:{slot}")
         be.submit(slot, bundle)
+      for pop_id in be.running():  # before poll: a worker that ends now reported its start already
+        _report_attempts(out, pop_id, attempts_seen, bar)
       for o in be.poll(poll_s, out):
+        _report_attempts(out, o.pop_id, attempts_seen, bar)
         _finish(led, out, o, max_retries, busy_until, bar)
       for pop_id in be.running():
         newest = _newest_checkpoint(pop_dir(out, pop_id))
@@ -1512,6 +1577,15 @@ def run_sweep(
       led.recover(out)
     led.close()
     lock.release()
+
+
+def _report_attempts(out: Path, pop_id: str, seen: dict[str, int], bar: _Progress) -> None:
+  """Writes to the driver's output what the population's new attempts met: corrupt checkpoints skipped."""
+  attempts = read_attempts(pop_dir(out, pop_id))
+  for a in attempts[seen.get(pop_id, 0) :]:
+    for msg in a.get("corrupt_skipped") or []:
+      bar.write(f"population {pop_id}: {msg}")
+  seen[pop_id] = len(attempts)
 
 
 def _next(led: Ledger, mine: set[str], busy_until: dict[str, float], running: set[str], retries: bool = True):
@@ -1570,8 +1644,30 @@ def _finish(led: Ledger, out: Path, o: Outcome, max_retries: int, busy_until: di
   bar.write(f"population {o.pop_id} {'failed for good' if final else 'failed, will retry'}: {first[:300]}")
 
 
+def driver_alive(out: str | os.PathLike) -> str | None:
+  """The "pid host" of the live driver holding `out`'s lock, or None when no driver is running there.
+
+  A driver holds an exclusive lock on sweep.lock while it lives (the kernel drops it when the
+  process dies, however it dies), so the lock tells a live driver from a killed one.
+  """
+  path = Path(out) / LOCK_NAME
+  if not path.is_file():
+    return None
+  try:
+    probe = _DirLock(path, record=False)
+  except BlockingIOError:
+    return _tail(path, 200).strip() or "?"
+  probe.release()
+  return None
+
+
 def status_table(out: str | os.PathLike) -> str:
-  """A text summary of the ledger at `out`: populations with status, attempts, failures, step."""
+  """A text summary of the ledger at `out`: populations with status, attempts, failures, step.
+
+  Populations the ledger holds as running while no driver is alive are shown as `dead`: their
+  driver was killed; rerunning the sweep resumes them from their last checkpoint.
+  """
+  driver = driver_alive(out)
   led = Ledger(Path(out) / LEDGER_NAME)
   try:
     lines = [
@@ -1579,14 +1675,27 @@ def status_table(out: str | os.PathLike) -> str:
     ]
     for p in led.populations():
       err = (p["error"] or "").strip().splitlines()[:1]
+      status = p["status"] if p["status"] != "running" or driver else "dead"
       lines.append(
-        f"{p['pop_id']:6} {p['task']:20} {p['replay_ratio']:>3} {p['n_agents']:>3} {p['status']:8} "
+        f"{p['pop_id']:6} {p['task']:20} {p['replay_ratio']:>3} {p['n_agents']:>3} {status:8} "
         f"{p['attempts']:>3} {p['failures']:>4} {p['last_step']:>9}  {(err[0] if err else '')[:80]}"
       )
     c = led.counts()
-    lines.append(
-      f"runs: {c['done']} done, {c['running']} running, {c['pending']} pending, {c['failed']} failed"
-    )
+    if driver:
+      lines.append(
+        f"runs: {c['done']} done, {c['running']} running, {c['pending']} pending, {c['failed']} failed "
+        f"(driver {driver})"
+      )
+    else:
+      lines.append(
+        f"runs: {c['done']} done, {c['running'] + c['pending']} pending, {c['failed']} failed; no driver is "
+        f"running"
+        + (
+          f" ({c['running']} were running when it died: rerun the sweep to resume them)"
+          if c["running"]
+          else ""
+        )
+      )
     return "\n".join(lines)
   finally:
     led.close()
