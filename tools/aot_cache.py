@@ -85,25 +85,10 @@ def exercise(task: str, steps: int) -> None:
 
   with tempfile.TemporaryDirectory(prefix="aot-") as out_dir:
     cfg = TrainConfig(
-      task=task,
-      configs=("none+none+none",),
-      seeds=(0,),
-      total_steps=steps,
-      eval_interval=steps,
-      eval_episodes=1,
-      random_steps=steps // 2,
-      device="cpu",
-      name=f"aot-{task}",
-      out_dir=out_dir,
-      checkpoint_interval=10**9,
-      log_interval=10**9,
-      overest_states=1,
-      overest_rollouts=2,
-      hidden=(32, 32),
-      batch_size=32,
-      progress=False,
-      tensorboard=False,
-      val_every=4,
+      task=task, configs=("none+none+none",), seeds=(0,), total_steps=steps, eval_interval=steps,
+      eval_episodes=1, random_steps=steps // 2, device="cpu", name=f"aot-{task}", out_dir=out_dir,
+      checkpoint_interval=10**9, log_interval=10**9, overest_states=1, overest_rollouts=2,
+      hidden=(32, 32), batch_size=32, progress=False, tensorboard=False, val_every=4,
     )
     Trainer(cfg, resume=False).run()
 
@@ -178,11 +163,8 @@ def main(argv: list[str] | None = None) -> None:
         built += bool(fut.result())
       except Exception as exc:  # a module this path cannot build: the GPU compiles it on first use
         failed.append(f"{futures[fut]}: {type(exc).__name__}: {str(exc)[:200]}")
-  print(
-    f"compiled {built} new, {len(todo) - built - len(failed)} cached, {len(failed)} failed, "
-    f"in {time.perf_counter() - t:.0f} s",
-    flush=True,
-  )
+  print(f"compiled {built} new, {len(todo) - built - len(failed)} cached, {len(failed)} failed, "
+        f"in {time.perf_counter() - t:.0f} s", flush=True)
   for line in failed:
     print("  failed:", line)
   if args.out:

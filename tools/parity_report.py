@@ -1,7 +1,7 @@
 """Turns the parity tests' JSON reports into the Markdown tables of docs/parity.md.
 
-BITTERWARP_PARITY_OUT=out/parity python -m pytest tests/test_task_*.py
-python -m tools.parity_report out/parity > docs/parity_tables.md
+    BITTERWARP_PARITY_OUT=out/parity python -m pytest tests/test_task_*.py
+    python -m tools.parity_report out/parity > docs/parity_tables.md
 """
 
 from __future__ import annotations
@@ -34,16 +34,12 @@ def task_section(name: str, r: dict) -> str:
       f"- One step from {one['states']} states ({one['contact_free']} contact-free; "
       f"{one['known_cause']} with a counted known cause: contact count or solver iterations differ):"
     )
-    lines += [
-      "",
-      "  | group | kind | contact-free max | all states p50 | all states max | within 1e-3 |",
-      "  |---|---|---|---|---|---|",
-    ]
+    lines += ["", "  | group | kind | contact-free max | all states p50 | all states max | within 1e-3 |",
+              "  |---|---|---|---|---|---|"]
     for g, v in one["groups"].items():
       if v["kind"] == "kinematic":
-        lines.append(
-          f"  | {g} | kinematic | {_e(v['contact_free_max'])} | {_e(v['all_p50'])} | {_e(v['all_max'])} | |"
-        )
+        lines.append(f"  | {g} | kinematic | {_e(v['contact_free_max'])} | {_e(v['all_p50'])} | "
+                     f"{_e(v['all_max'])} | |")
       else:
         lines.append(f"  | {g} | force | | {_e(v['p50'])} | {_e(v['max'])} | {v['within_tol']:.1%} |")
     rew = one["reward"]
@@ -52,10 +48,8 @@ def task_section(name: str, r: dict) -> str:
     for key in ("contact_qpos", "contact_qvel"):
       if key in one:
         d = one[key]
-        lines.append(
-          f"- Contact states, next {key.split('_')[1]} error / scale: p50 {_e(d['p50'])}, "
-          f"p95 {_e(d['p95'])}, max {_e(d['max'])}."
-        )
+        lines.append(f"- Contact states, next {key.split('_')[1]} error / scale: p50 {_e(d['p50'])}, "
+                     f"p95 {_e(d['p95'])}, max {_e(d['max'])}.")
   if "rollout" in r:
     ro = r["rollout"]
     split = f"{ro.get('episodes_world')} (bitterwarp) / {ro.get('episodes_dm')} (dm_control)"
@@ -68,10 +62,8 @@ def task_section(name: str, r: dict) -> str:
     )
   if "initial" in r:
     ini = r["initial"]
-    lines.append(
-      f"- Initial states over {ini['resets']} resets: largest mean difference z = "
-      f"{ini['max_mean_z']:.2f} (limit 4.5), standard deviations within 15%."
-    )
+    lines.append(f"- Initial states over {ini['resets']} resets: largest mean difference z = "
+                 f"{ini['max_mean_z']:.2f} (limit 4.5), standard deviations within 15%.")
   lines.append("")
   return "\n".join(lines)
 
@@ -81,10 +73,8 @@ def mw_section(name: str, r: dict) -> str:
   lines = [f"### {name}", ""]
   if "reset_state" in r:
     rs = r["reset_state"]
-    lines.append(
-      f"- Reset from the same random vector (max error / scale): qpos {_e(rs.get('qpos'))}, "
-      f"obs {_e(rs.get('obs'))}."
-    )
+    lines.append(f"- Reset from the same random vector (max error / scale): qpos {_e(rs.get('qpos'))}, "
+                 f"obs {_e(rs.get('obs'))}.")
   if "reset_distribution" in r:
     rd = r["reset_distribution"]
     lines.append(f"- Reset distribution over {rd['resets']} resets: smallest KS p = {rd['min_ks_p']:.3f}.")
@@ -106,10 +96,8 @@ def mw_section(name: str, r: dict) -> str:
     for key in ("obs_contact", "qpos_contact", "qvel_contact", "reward_contact"):
       if key in one:
         d = one[key]
-        lines.append(
-          f"  - contact states, {key.split('_')[0]} error / scale: p50 {_e(d['p50'])}, "
-          f"p95 {_e(d['p95'])}, max {_e(d['max'])}."
-        )
+        lines.append(f"  - contact states, {key.split('_')[0]} error / scale: p50 {_e(d['p50'])}, "
+                     f"p95 {_e(d['p95'])}, max {_e(d['max'])}.")
   for pol, ro in r.get("rollouts", {}).items():
     lo, hi = ro["return_ci99"]
     lines.append(

@@ -163,7 +163,9 @@ def aggregate(rounds: Sequence[Sequence[tuple[str, str, float]]], steps: int, st
     steps: control steps per round.
     step_ms: the measured step time that `pct` refers to.
   """
-  per_round: dict[tuple[str, str], list[list[float]]] = collections.defaultdict(lambda: [[] for _ in rounds])
+  per_round: dict[tuple[str, str], list[list[float]]] = collections.defaultdict(
+    lambda: [[] for _ in rounds]
+  )
   for i, records in enumerate(rounds):
     for name, kind, ms in records:
       per_round[(name, kind)][i].append(ms)

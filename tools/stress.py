@@ -80,17 +80,13 @@ def stress(name: str, episodes: int, device: str, sample_every: int, seed: int) 
 def main(argv: list[str] | None = None) -> list[dict]:
   args = tyro.cli(Args, args=argv)
   rows = [stress(n, args.episodes, args.device, args.sample_every, args.seed) for n in args.tasks]
-  print(
-    f"| task | episodes | nconmax | max contacts | njmax | max nefc | overflowed worlds | "
-    f"iteration-limit worlds | bad resets | s |   ({datetime.date.today()}, {rows[0]['device']})"
-  )
+  print(f"| task | episodes | nconmax | max contacts | njmax | max nefc | overflowed worlds | "
+        f"iteration-limit worlds | bad resets | s |   ({datetime.date.today()}, {rows[0]['device']})")
   print("|---|---|---|---|---|---|---|---|---|---|")
   for r in rows:
-    print(
-      f"| {r['task']} | {r['episodes']} | {r['nconmax']} | {r['max_ncon']} | {r['njmax']} | "
-      f"{r['max_nefc']} | {r['buffer_overflow_worlds']} | {r['iteration_limit_worlds']} | "
-      f"{r['bad_resets']} | {r['seconds']:.1f} |"
-    )
+    print(f"| {r['task']} | {r['episodes']} | {r['nconmax']} | {r['max_ncon']} | {r['njmax']} | "
+          f"{r['max_nefc']} | {r['buffer_overflow_worlds']} | {r['iteration_limit_worlds']} | "
+          f"{r['bad_resets']} | {r['seconds']:.1f} |")
     if r["error"]:
       print("  error:", r["error"])
   if args.out:
