@@ -184,7 +184,7 @@ def test_patterns_expand_against_the_80_names():
 def test_packing_respects_max_pop_and_the_memory_plan():
   spec = _spec(configs=("none+none+*",), seeds=(0, 1, 2), max_pop=7)  # 5 configs x 3 seeds
   runs, _ = sweep.validate(spec)
-  per_agent = sweep.agent_bytes(spec, "cartpole-swingup")
+  per_agent = sweep.agent_bytes(spec, "cartpole-swingup") + sweep.learner_bytes(spec, "cartpole-swingup")
   plans = sweep.pack(runs, spec, device_bytes=10**12)  # memory no limit: max_pop decides
   assert [p.n_agents for p in plans] == [6, 6, 3]  # 2 configs x 3 seeds fit 7; 5 configs -> 2, 2, 1
   assert sorted(r.run_id for p in plans for r in p.runs()) == sorted(r.run_id for r in runs)
@@ -193,8 +193,20 @@ def test_packing_respects_max_pop_and_the_memory_plan():
   plans = sweep.pack(runs, spec, device_bytes=2 * (2 * per_agent) + 1)
   assert {p.seeds for p in plans} == {(0, 1), (2,)} and all(len(p.configs) == 1 for p in plans)
   assert len(plans) == 10 and max(p.n_agents for p in plans) == 2
-  with pytest.raises(sweep.SpecError, match=r"lower --loop.replay-capacity, or raise --memory-gb"):
+  with pytest.raises(sweep.SpecError, match=r"--loop.replay-capacity, or raise --memory-gb"):
     sweep.pack(runs, spec, device_bytes=per_agent)
+
+
+def test_memory_plan_counts_the_networks_and_names_real_sizes():
+  """A 4096^3 network does not fit a 4 GB card: the plan says so with the figures (not "0.00 GB")."""
+  spec = _spec(tasks=("hopper-hop",), loop={"hidden": (4096, 4096, 4096)})
+  runs, _ = sweep.validate(spec)
+  learner = sweep.learner_bytes(spec, "hopper-hop")
+  assert learner > 1e9  # ~ 14 copies of 2 x 33.6M weights in float32, and the activations
+  with pytest.raises(sweep.SpecError, match=r"needs 2\.\d+ GB \(replay [\d.]+ kB, networks, optimizer and") as e:
+    sweep.pack(runs, spec, device_bytes=4 * 10**9)
+  assert "0.00 GB" not in str(e.value) and "planned per device (50% of 4 GB)" in str(e.value)
+  assert [sweep.fmt_bytes(n) for n in (512, 23_400, 2.58e9)] == ["512 B", "23.4 kB", "2.58 GB"]
 
 
 def test_split_groups_packs_one_population_per_learner_group():

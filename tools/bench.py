@@ -41,6 +41,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
+from typing import Annotated
 
 import mujoco
 import mujoco_warp as mjw
@@ -58,21 +59,25 @@ CPU_STEPS = 10
 CUDA_STEPS = 100
 
 
+def _hint(default: str):
+  """A flag's "(default: ...)" in words, where its value is a placeholder for a rule (printed once)."""
+  return tyro.conf.arg(help_behavior_hint=f"(default: {default})")
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
-  tasks: tuple[str, ...] = ()
-  """task names (default: every registered task, see `bitterwarp.tasks.names()`)"""
-  nworlds: tuple[int, ...] = ()
-  """world counts (default: 1 16 64 256 on the CPU, 1024 4096 8192 on CUDA)"""
-  steps: int = 0
-  """control steps per timed repeat (default: 10 on the CPU, 100 on CUDA); raw mjw.step runs
-  steps x n_substeps physics steps per repeat"""
+  tasks: Annotated[tuple[str, ...], _hint("every registered task")] = ()
+  """task names (see `bitterwarp.tasks.names()`)"""
+  nworlds: Annotated[tuple[int, ...], _hint("1 16 64 256 on the CPU, 1024 4096 8192 on CUDA")] = ()
+  """world counts"""
+  steps: Annotated[int, _hint("10 on the CPU, 100 on CUDA")] = 0
+  """control steps per timed repeat; raw mjw.step runs steps x n_substeps physics steps per repeat"""
   repeats: int = 5
   """timed repeats; the median is reported"""
   warmup: int = 3
   """untimed control steps before timing (kernels compile on first use)"""
-  device: str | None = None
-  """Warp device, e.g. "cpu" or "cuda:0" (default: Warp's preferred device)"""
+  device: Annotated[str | None, _hint("Warp's preferred device")] = None
+  """Warp device, e.g. "cpu" or "cuda:0"."""
   uncaptured: bool = True
   """also time the env step uncaptured (`capture=False`) and report the graph's speedup"""
   skip_dm_control: bool = False

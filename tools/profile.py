@@ -30,6 +30,7 @@ import statistics
 import sys
 import time
 from collections.abc import Sequence
+from typing import Annotated
 
 import tyro
 import warp as wp
@@ -46,16 +47,16 @@ CUDA_NWORLD = 4096
 class Config:
   task: str = "hopper-hop"
   """task name (see `bitterwarp.tasks.names()`)"""
-  nworld: int = 0
-  """number of worlds (default: 16 on the CPU, 4096 on CUDA)"""
+  nworld: Annotated[int, bench._hint("16 on the CPU, 4096 on CUDA")] = 0
+  """number of worlds"""
   steps: int = 5
   """profiled control steps; the table is per step"""
   repeats: int = 5
   """rounds of `steps` steps, timed and profiled; medians over rounds are reported"""
   warmup: int = 3
   """untimed control steps before profiling (kernels compile on first use)"""
-  device: str | None = None
-  """Warp device, e.g. "cpu" or "cuda:0" (default: Warp's preferred device)"""
+  device: Annotated[str | None, bench._hint("Warp's preferred device")] = None
+  """Warp device, e.g. "cpu" or "cuda:0"."""
   seed: int = 0
   """seed of the worlds"""
   top: int = 0
@@ -163,9 +164,7 @@ def aggregate(rounds: Sequence[Sequence[tuple[str, str, float]]], steps: int, st
     steps: control steps per round.
     step_ms: the measured step time that `pct` refers to.
   """
-  per_round: dict[tuple[str, str], list[list[float]]] = collections.defaultdict(
-    lambda: [[] for _ in rounds]
-  )
+  per_round: dict[tuple[str, str], list[list[float]]] = collections.defaultdict(lambda: [[] for _ in rounds])
   for i, records in enumerate(rounds):
     for name, kind, ms in records:
       per_round[(name, kind)][i].append(ms)

@@ -393,8 +393,9 @@ def learner_bytes(spec: SweepSpec, task: str) -> int:
 
   actor, critic = mlp(ts.obs_dim, 2 * ts.act_dim), mlp(ts.obs_dim + ts.act_dim, 1)
   params = 4 * actor + 4 * 2 * critic + 2 * critic  # (param, grad, 2 moments); targets: params only
-  batch = max(spec.loop.batch_size, spec.loop.metric_batch)
-  activations = 12 * batch * sum(h)  # online and target critics, actor, backward: about 12 passes
+  # The update: about 12 passes of the batch (online and target critics, actor, their backward); the
+  # metrics: a few forward passes of their batch.
+  activations = (12 * spec.loop.batch_size + 3 * spec.loop.metric_batch) * sum(h)
   return 4 * (params + activations)
 
 
