@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+import sys
 from collections.abc import Sequence
 
 import tyro
@@ -46,6 +47,29 @@ class Args:
   """title of the page"""
 
 
+def _input_error(args: Args) -> str:
+  """Why these results cannot make a report, in one line ("" when they can be read)."""
+  from bitterwarp.trainer import config
+
+  p = args.results
+  if p.is_dir() and not any(p.rglob("*.parquet")):
+    return f"{p} holds no Parquet files: pass the results that bitterwarp-sweep or bitterwarp-train wrote"
+  if p.is_file():
+    with open(p, "rb") as f:
+      if f.read(4) != b"PAR1":
+        return f"{p} is not a Parquet file: pass a results .parquet file or a folder of them"
+  try:
+    config.parse(args.baseline)
+  except ValueError as exc:
+    return f"--baseline: {exc}"
+  return ""
+
+
+def _fail(msg: str):
+  print(f"bitterwarp-report: error: {msg}", file=sys.stderr)
+  raise SystemExit(2)
+
+
 def main(argv: Sequence[str] | None = None) -> pathlib.Path:
   """CLI entry point: writes the report and prints the path of its index.html."""
   args = tyro.cli(Args, args=argv, prog="bitterwarp-report", description=__doc__.split("\n\n")[0])
@@ -56,7 +80,14 @@ def main(argv: Sequence[str] | None = None) -> pathlib.Path:
     raise SystemExit(
       f"no results at {args.results}: pass the Parquet file or folder that bitterwarp-sweep wrote"
     )
+  if err := _input_error(args):
+    _fail(err)
   rows = report.load_results(args.results)
+  if args.baseline not in set(rows["config"]):
+    _fail(
+      f"--baseline {args.baseline} is not among the results' configs: "
+      f"{', '.join(sorted(set(rows['config'])))}"
+    )
   opts = report.ReportOptions(
     reps=args.reps,
     seed=args.seed,
