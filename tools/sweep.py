@@ -211,7 +211,10 @@ def main(argv: list[str] | None = None) -> int:
       f"usage: {PROG} --spec FILE [--out DIR] | {PROG} --task NAME ... [--configs ...] [--out DIR]",
       file=sys.stderr,
     )
-    print(f"{PROG}: error: give a spec (--spec grid.toml) or the tasks (--task NAME ...); --help tells more")
+    print(
+      f"{PROG}: error: give a spec (--spec grid.toml) or the tasks (--task NAME ...); --help tells more",
+      file=sys.stderr,
+    )
     return 2
   try:
     g = args.grid

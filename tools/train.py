@@ -89,31 +89,43 @@ def resume_command(argv: list[str]) -> str:
   return shlex.join([PROG, *(a for a in argv if a != "--no-resume")])
 
 
+def parse(argv: list[str]) -> Args:
+  """The arguments of one call, checked before anything is built.
+
+  Raises:
+    ValueError: a bad value (an unknown preset, config or task, sizes, an --out-dir that is a
+      file, too few evaluation points), with the fix in its message.
+    SystemExit: a flag tyro cannot parse (tyro prints why).
+  """
+  preset = _preset_arg(argv)
+  if preset not in PRESETS:
+    raise ValueError(f"unknown --preset {preset!r}; choose one of {', '.join(PRESETS)}")
+  default = Args(train=PRESETS[preset], preset=preset)
+  args = tyro.cli(
+    Args, args=argv, default=default, prog=PROG, description=__doc__, config=(tyro.conf.OmitArgPrefixes,)
+  )
+  cfg = args.train
+  _cli.check_out_dir(cfg.run_dir, "--out-dir" if cfg.out_dir else "--name")
+  _cli.check_eval_points(
+    cfg.total_steps, cfg.eval_interval, "--total-steps and --eval-interval", args.allow_few_evals
+  )
+  return args
+
+
 def main(argv: list[str] | None = None) -> int:
   argv = sys.argv[1:] if argv is None else list(argv)
   if "--list-configs" in argv:  # before building anything
     print("\n".join(all_config_names()))
     return 0
-  preset = _preset_arg(argv)
-  if preset not in PRESETS:
-    print(f"{PROG}: error: unknown --preset {preset!r}; choose one of {', '.join(PRESETS)}", file=sys.stderr)
-    return 2
-  default = Args(train=PRESETS[preset], preset=preset)
   try:
-    args = tyro.cli(
-      Args, args=argv, default=default, prog=PROG, description=__doc__, config=(tyro.conf.OmitArgPrefixes,)
-    )
-    cfg = args.train
-    _cli.check_out_dir(cfg.run_dir, "--out-dir" if cfg.out_dir else "--name")
-    _cli.check_eval_points(
-      cfg.total_steps, cfg.eval_interval, "--total-steps and --eval-interval", args.allow_few_evals
-    )
+    args = parse(argv)
   except ValueError as exc:  # TrainConfig's checks and ours: names, task, sizes (nothing built yet)
     print(f"{PROG}: error: {exc}", file=sys.stderr)
     return 2
   if args.list_configs:
     print("\n".join(all_config_names()))
     return 0
+  cfg = args.train
 
   _cli.quiet_start()
   import torch
