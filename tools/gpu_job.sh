@@ -66,11 +66,11 @@ fi
 nvidia-smi --query-gpu=name,memory.total,clocks.sm,clocks.max.sm --format=csv,noheader | tee $R/gpu.txt
 DMC="hopper-hop dog-run humanoid-walk quadruped-run acrobot-swingup humanoid-run dog-trot"
 MW="mw-reach mw-push mw-hammer mw-sweep mw-coffee-push mw-stick-pull mw-hand-insert"
-# The study's sizes: tools.train's own defaults are the CPU demo (4 worlds per agent, 64-64,
-# batch 64, a validation step every 4 iterations), which the probes here must not run.
+# The study's sizes (tools.train's defaults, spelled out so that a probe's sizes read off this
+# line); the probes evaluate once, at their end (--allow-few-evals).
 TRAIN="--device cuda --no-progress --no-tensorboard --eval-episodes 2 --overest-states 1 \
   --overest-rollouts 2 --random-steps 1000 --log-interval 500 --checkpoint-interval 1000000 \
-  --hidden 256 256 --batch-size 256 --worlds-per-agent 1 --val-every 1"
+  --hidden 256 256 --batch-size 256 --worlds-per-agent 1 --val-every 1 --allow-few-evals"
 
 C16=none+none+none,cdq+none+none,none+ln+res,cdq+ln+res,none+sn+none,none+wd+res,top+none+none,gpl+none+none,none+ln+none,none+wd+none,none+none+res,none+none+crelu,none+none+sam,none+none+redo,cdq+ln+none,top+ln+res
 
