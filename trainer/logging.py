@@ -3,8 +3,9 @@
 `metrics.parquet` holds one row per (agent, evaluation point), rewritten whole (temp file + rename)
 at every evaluation point, so a reader never sees a partial file and a resumed run, which restores
 the rows from its checkpoint, rewrites exactly what the straight run would have. TensorBoard
-event files go to `tb/`; a resumed run opens its writer with `purge_step` at the resumed step, so
-TensorBoard drops the events a killed run wrote after its last checkpoint.
+event files go to `tb/`; a run resumed from step N opens its writer with `purge_step` N + 1 (the
+checkpoint at N follows every event logged at N), so TensorBoard drops the events a killed run
+wrote after its last checkpoint and keeps the evaluation point at N.
 """
 
 from __future__ import annotations

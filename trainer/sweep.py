@@ -7,8 +7,9 @@
 Runs and populations. A run is one agent: (task, config, replay ratio, seed), named by `run_id`
 ("<task>/rr<RR>/<config>/seed<seed>"). Runs that share task and RR are packed into populations,
 rectangles of configs x seeds, each one `trainer.loop.Trainer` run of P agents. P is at most
-`max_pop` and what the replay memory plan allows on one device (`agent_bytes`: training and
-validation replay of one agent, against `memory_fraction` of the device's memory). A population's
+`max_pop` and what the memory plan allows on one device (`agent_bytes`: training and
+validation replay of one agent; `learner_bytes`: an estimate of its networks, optimizer state and
+activations; together against `memory_fraction` of the device's memory). A population's
 results depend on its make-up (the loop keys a training world's episodes by the agent's position),
 so packing is decided once, when the runs enter the ledger, and never redone: rerunning with
 another `max_pop` packs only runs new to the ledger.
@@ -28,6 +29,11 @@ attempt appends a line to `attempts.jsonl` (pid, the step it resumed from, stray
 interrupted checkpoint writes, corrupt checkpoints skipped). A failed attempt (an exception, or a
 worker that died) counts a failure; the population goes back to `pending` until it has failed
 `max_retries + 1` times, then it is `failed` with its error, and the rest of the grid goes on.
+SIGINT or SIGTERM makes a worker checkpoint at its current step and exit (128 + the signal), and
+the population goes back to `pending` with no failure counted; a driver stopped that way (Ctrl-C
+reaches its whole process group) waits for its workers' checkpoints. A driver holds `sweep.lock`
+while it lives, so `status_table` tells the populations of a killed driver (`dead`) from running
+ones.
 
 Backends. `local`: one worker process per device (each visible GPU, pinned with
 CUDA_VISIBLE_DEVICES, else `workers` CPU processes, default 1), a fresh process per population
