@@ -70,9 +70,7 @@ def check_device(device: str, flag: str = "--device") -> None:
   import warp as wp
 
   if not (torch.cuda.is_available() and wp.is_cuda_available()):
-    raise CliError(
-      f"{flag} {device}: no CUDA GPU is visible here (torch and Warp see none); use cpu or auto"
-    )
+    raise CliError(f"{flag} {device}: no CUDA GPU is visible here (torch and Warp see none); use cpu or auto")
   if ":" in device:
     k = int(device.split(":", 1)[1])
     if k >= torch.cuda.device_count():
