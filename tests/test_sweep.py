@@ -203,7 +203,9 @@ def test_memory_plan_counts_the_networks_and_names_real_sizes():
   runs, _ = sweep.validate(spec)
   learner = sweep.learner_bytes(spec, "hopper-hop")
   assert learner > 1e9  # ~ 14 copies of 2 x 33.6M weights in float32, and the activations
-  with pytest.raises(sweep.SpecError, match=r"needs 2\.\d+ GB \(replay [\d.]+ kB, networks, optimizer and") as e:
+  with pytest.raises(
+    sweep.SpecError, match=r"needs 2\.\d+ GB \(replay [\d.]+ kB, networks, optimizer and"
+  ) as e:
     sweep.pack(runs, spec, device_bytes=4 * 10**9)
   assert "0.00 GB" not in str(e.value) and "planned per device (50% of 4 GB)" in str(e.value)
   assert [sweep.fmt_bytes(n) for n in (512, 23_400, 2.58e9)] == ["512 B", "23.4 kB", "2.58 GB"]
@@ -640,3 +642,53 @@ def test_spec_hash_of_earlier_ledgers_still_matches():
     {**raw, "loop": {"hidden": [64, 64], "compile_update": True, "shared_val_world": False}}
   )
   assert sweep.spec_hash(same) == sweep.spec_hash(s2)
+
+
+@pytest.mark.parametrize("corun", ["1", "2"])
+def test_ctrl_c_checkpoints_the_workers_then_resumes_to_the_reference_results(
+  reference, spec_file, tmp_path, corun
+):
+  """Ctrl-C (SIGINT to the driver's process group, as a terminal sends it) mid-run: each worker
+  checkpoints at its current step and exits 130 with a line saying so, the driver exits 130 with
+  the command that resumes, no failure is counted, and the rerun ends at the reference results."""
+  ref_out, ref_table = reference
+  out, log_path = tmp_path / "sweep", tmp_path / "log.txt"
+  with open(log_path, "wb") as f:
+    proc = subprocess.Popen(
+      _cmd(spec_file, out, "--corun", corun), stdout=f, stderr=subprocess.STDOUT, start_new_session=True
+    )
+  try:
+    t0 = time.monotonic()
+    while not list(out.glob("pops/*/run/checkpoints/ckpt-*.ckpt")):  # a worker is training
+      assert proc.poll() is None, _log_tail(log_path)
+      assert time.monotonic() - t0 < 300
+      time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    assert proc.wait(timeout=180) == 130, _log_tail(log_path)
+  finally:
+    if proc.poll() is None:
+      os.killpg(proc.pid, signal.SIGKILL)
+      proc.wait()
+  text = _log_tail(log_path)
+  assert (
+    "bitterwarp-sweep: SIGINT: running populations checkpointed and stopped; resume with: bitterwarp-sweep "
+    in text
+  )
+  assert "Traceback" not in text
+  stopped = []
+  for log_file in sorted(out.glob("pops/*/worker.log")):  # a co-run worker logs in its first population's
+    lines = [ln for ln in log_file.read_text().splitlines() if ": SIGINT at env step " in ln]
+    for ln in lines:
+      step = int(ln.split("at env step ")[1].split(":")[0])
+      pop = ln.split()[1].rstrip(":")
+      names = _ckpt_names(out / "pops" / pop)
+      assert f"ckpt-{step:012d}.ckpt" in names  # the checkpoint of the signal's step
+      stopped.append(step)
+  assert stopped and all(0 < s < STEPS for s in stopped), stopped
+  led = _ledger(out)
+  try:
+    assert all(p["failures"] == 0 and p["status"] != "running" for p in led.populations())
+  finally:
+    led.close()
+  assert _run(_cmd(spec_file, out), log_path) == 0, _log_tail(log_path)
+  _assert_tables_equal(sweep.read_results(out), ref_table)

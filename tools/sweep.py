@@ -226,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{PROG}: error: {exc}", file=sys.stderr)
     return 2
   _cli.quiet_start()
+  from bitterwarp.trainer.loop import resolve_device
+
+  print(_cli.device_line(resolve_device(g.loop.device)))
   logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
   resume = shlex.join([PROG, *argv])
   old_term = signal.signal(signal.SIGTERM, _raise_terminated)
