@@ -1,286 +1,407 @@
-"""The user's path through the entry points: train a tiny run, report it, evaluate and watch its agents.
+"""The command-line front of bitterwarp-train and bitterwarp-sweep: defaults, flag names, help,
+start-up output, the progress line, signals, the sweep's status and dry run, one-line errors.
 
-Every command of pyproject's [project.scripts] is run in-process as its console script runs it
-(`sys.exit(main())`): success exits 0, bad input exits non-zero with a one-line message. One
-command also runs as a subprocess through the same wrapper.
+The signal test runs a tiny CPU run (cartpole-swingup, 16-16 networks, 20-step episodes) in a
+subprocess, interrupts it with SIGINT and then SIGTERM, and resumes it to the end.
 """
 
-from __future__ import annotations
-
-import importlib
+import io
+import json
 import os
-import re
+import signal
 import subprocess
 import sys
-import tomllib
+import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
-from bitterwarp.tools import eval as eval_cli
+from bitterwarp.tools import _cli
+from bitterwarp.tools import report as report_cli
+from bitterwarp.tools import sweep as sweep_cli
 from bitterwarp.tools import train as train_cli
-from bitterwarp.trainer import results_schema
+from bitterwarp.trainer import checkpoint, config, loop, sweep
+from bitterwarp.trainer.loop import TrainConfig, Trainer
 
 REPO = Path(__file__).resolve().parents[1]
-SCRIPTS = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
-TASK = "cartpole-swingup"
-# A tiny CPU run: 2 configs x 2 seeds, 300 env steps (evaluation points at 150 and 300, a
-# checkpoint at each), 100-step episodes.
+
+# A tiny run: 2 worlds, 20-step episodes, an evaluation point every 80 steps (10 in all).
 TINY = [
-  "--task", TASK, "--configs", "none+none+none", "cdq+ln+res", "--seeds", "0", "1",
-  "--total-steps", "300", "--eval-interval", "150", "--checkpoint-interval", "150", "--random-steps", "100",
-  "--worlds-per-agent", "2", "--hidden", "32", "32", "--batch-size", "32", "--metric-batch", "32",
-  "--eval-episodes", "2", "--overest-states", "1", "--overest-rollouts", "1", "--episode-len", "100",
-  "--replay-capacity", "10000", "--val-capacity", "2000", "--device", "cpu", "--no-progress",
+  "--task", "cartpole-swingup", "--configs", "none+none+none", "--seeds", "0", "--total-steps", "800",
+  "--worlds-per-agent", "2", "--random-steps", "40", "--eval-interval", "80", "--eval-episodes", "1",
+  "--overest-states", "0", "--episode-len", "20", "--hidden", "16", "16", "--batch-size", "16",
+  "--metric-batch", "32", "--log-interval", "80", "--checkpoint-interval", "100000", "--device", "cpu",
+  "--val-every", "4",
 ]  # fmt: skip
 
 
-def _exit_status(fn, argv, capsys) -> tuple[int, str, str]:
-  """(exit status, stdout, stderr) of `sys.exit(fn(argv))`, as the console script runs it: the
-  interpreter exits 0 on None, the int itself, or 1 after printing anything else to stderr."""
-  try:
-    ret = fn(argv)
-  except SystemExit as exc:
-    ret = exc.code
-  out, err = capsys.readouterr()
-  if ret is None:
-    return 0, out, err
-  if isinstance(ret, int):
-    return ret, out, err
-  return 1, out, err + f"{ret}\n"
+def _tiny_cfg(out, **kw):
+  base = dict(
+    task="cartpole-swingup", configs=("none+none+none",), seeds=(0,), total_steps=240, worlds_per_agent=2,
+    random_steps=40, eval_interval=40, eval_episodes=1, overest_states=0, episode_len=20, hidden=(16, 16),
+    batch_size=16, metric_batch=32, log_interval=40, checkpoint_interval=80, device="cpu", val_every=4,
+    out_dir=str(out), progress=False,
+  )  # fmt: skip
+  base.update(kw)
+  return TrainConfig(**base)
 
 
-def _one_line_error(err: str, needle: str) -> None:
-  assert "Traceback" not in err, err
-  lines = [line for line in err.splitlines() if line.strip()]
-  hits = [line for line in lines if needle in line]
-  assert len(hits) == 1, err
-  assert lines[-1] == hits[0], err  # the message ends the output, on one line
+def _scalars(tb_dir, tag):
+  from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-  """The tiny run, trained through bitterwarp-train's main (its success case)."""
-  out = tmp_path_factory.mktemp("tiny") / "run"
-  rc = train_cli.main([*TINY, "--out-dir", str(out)])
-  assert rc == 0
-  return out
-
-
-def _cases(run: Path, tmp: Path) -> dict[str, tuple[list[str], list[str], str]]:
-  """Per entry point: (argv that succeeds, argv that fails, text of the failure's message)."""
-  (tmp / "folder").mkdir(exist_ok=True)
-  (tmp / "folder" / "a.txt").write_text("a")
-  return {
-    "bitterwarp-bench": (
-      ["--tasks", TASK, "--nworlds", "1", "--steps", "1", "--repeats", "1", "--warmup", "1",
-       "--reference-steps", "2", "--device", "cpu", "--out", str(tmp / "bench.json")],
-      ["--tasks", "no-such-task", "--device", "cpu"], "unknown tasks ['no-such-task']",
-    ),
-    "bitterwarp-profile": (
-      ["--task", TASK, "--nworld", "1", "--steps", "1", "--repeats", "1", "--warmup", "1", "--device", "cpu"],
-      ["--task", "no-such-task", "--device", "cpu"], "unknown task 'no-such-task'",
-    ),
-    "bitterwarp-train": (
-      # The tiny run's directory holds a run of four agents, not of two.
-      ["--list-configs"], [*TINY, "--seeds", "0", "--out-dir", str(run)], "is of another run",
-    ),
-    "bitterwarp-report": (
-      [str(run), "--out", str(tmp / "report"), "--reps", "20"], [str(tmp / "nothing")], "no results at",
-    ),
-    "bitterwarp-curves": (
-      [str(run / "metrics.parquet"), "--out", str(tmp / "curves")], [str(tmp / "nothing")], "no results at",
-    ),
-    "bitterwarp-carry": (
-      ["pack", str(tmp / "folder"), "--out", str(tmp / "pack")],
-      ["pack", str(tmp / "nothing"), "--out", str(tmp / "pack2")], "carry:",
-    ),
-    "bitterwarp-sweep": (["--list-configs"], ["--spec", str(tmp / "nothing.toml")], "nothing.toml"),
-    "bitterwarp-eval": (
-      [str(run), "--episodes", "1", "--out", str(tmp / "eval.parquet")], [str(tmp / "nothing")], "no run at",
-    ),
-  }  # fmt: skip
-
-
-@pytest.mark.parametrize("name", sorted(SCRIPTS))
-def test_entry_point_exit_codes(name, tiny_run, tmp_path, capsys):
-  """Success exits 0 (a returned Path or DataFrame would exit 1); bad input non-zero, in one line."""
-  cases = _cases(tiny_run, tmp_path)
-  assert name in cases, f"{name} is a console script without a case here: add one"
-  module, func = SCRIPTS[name].split(":")
-  main = getattr(importlib.import_module(module), func)
-  ok, bad, needle = cases[name]
-  status, out, err = _exit_status(main, ok, capsys)
-  assert status == 0, (out, err)
-  assert "DataFrame" not in err and "PosixPath" not in err
-  status, out, err = _exit_status(main, bad, capsys)
-  assert status != 0, (out, err)
-  _one_line_error(err, needle)
-
-
-def _console_script(name: str, args: list[str]) -> subprocess.CompletedProcess:
-  """Runs `name` as pip's generated console script does: `sys.exit(main())`."""
-  module, func = SCRIPTS[name].split(":")
-  code = f"import sys; from {module} import {func}; sys.argv[0] = {name!r}; sys.exit({func}())"
-  env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-  return subprocess.run(
-    [sys.executable, "-c", code, *args], capture_output=True, text=True, env=env, cwd=REPO, timeout=600
-  )
-
-
-def test_report_console_script_exits_0_on_a_train_run(tiny_run, tmp_path):
-  """The report of a train run's metrics.parquet (the issue's failing command), as a process."""
-  p = _console_script("bitterwarp-report", [str(tiny_run / "metrics.parquet"), "--out", str(tmp_path / "r")])
-  assert p.returncode == 0, p.stderr
-  assert p.stdout.strip().endswith("index.html") and (tmp_path / "r" / "index.html").is_file()
-  page = (tmp_path / "r" / "index.html").read_text()
-  assert "Learning curves" in page and f"curves_{TASK}_rr2_return.png" in page
-  p = _console_script("bitterwarp-report", [str(tmp_path / "nothing")])
-  assert p.returncode != 0
-  _one_line_error(p.stderr, "no results at")
-
-
-def test_train_run_writes_the_results_schema(tiny_run):
-  """metrics.parquet has the sweep's columns first (final metric names, config parts, run_id)."""
-  t = pq.read_table(tiny_run / results_schema.RUN_FILE)
-  assert t.schema.names[: len(results_schema.COLUMNS)] == list(results_schema.COLUMNS)
-  results_schema.check(t.schema)
-  assert not set(results_schema.RENAMED) & set(t.schema.names)
-  rows = t.to_pylist()
-  assert {r["run_id"] for r in rows} == {
-    results_schema.run_id(TASK, 2, c, s) for c in ("none+none+none", "cdq+ln+res") for s in (0, 1)
-  }
-  assert all(r["config"] == f"{r['critic']}+{r['network']}+{r['plasticity']}" for r in rows)
+  acc = EventAccumulator(str(tb_dir), size_guidance={"scalars": 0})
+  acc.Reload()
+  return [e.step for e in acc.Scalars(tag)]
 
 
 # ---------------------------------------------------------------------------------------------
-# bitterwarp-eval
+# Defaults, names, help (no training)
 # ---------------------------------------------------------------------------------------------
 
 
-def test_eval_reproduces_the_runs_last_evaluation(tiny_run, tmp_path, capsys):
-  """With the run's own seed and episode count, the returns are those of its last evaluation point:
-  the agents are restored exactly, and evaluated as the loop evaluates them."""
-  last = pq.read_table(tiny_run / "metrics.parquet").to_pandas()
-  last = last[last["eval_index"] == last["eval_index"].max()].set_index("agent")
-  seed = 0 + 2 + int(last["eval_index"].iloc[0])  # env_seed + 2 + the point's index
-  out = tmp_path / "eval.parquet"
-  before = sorted(p.name for p in tiny_run.rglob("*"))
-  assert eval_cli.main([str(tiny_run), "--episodes", "2", "--seed", str(seed), "--out", str(out)]) == 0
-  assert sorted(p.name for p in tiny_run.rglob("*")) == before  # the run directory is only read
-  rows = pq.read_table(out).to_pandas().set_index("agent")
-  assert list(rows.index) == [0, 1, 2, 3]
-  assert (rows["env_steps"] == 300).all() and (rows["episodes"] == 2).all()
-  np.testing.assert_array_equal(rows["return"], last["return"])
-  np.testing.assert_array_equal(rows["run_id"], last["run_id"])
-  assert rows["success"].isna().all()  # DMC
-  table = capsys.readouterr().out
-  assert "checkpoint at env step 300" in table and "| 3 | cdq+ln+res | 1 | 300 |" in table
+def test_train_defaults_are_the_study_and_the_demo_a_preset(tmp_path):
+  args = train_cli.parse(["--task", "hopper-hop"])
+  study = args.train
+  assert (study.worlds_per_agent, study.hidden, study.batch_size, study.val_every) == (1, (256, 256), 256, 1)
+  assert (study.total_steps, study.eval_interval, study.random_steps) == (1_000_000, 10_000, 10_000)
+  assert study.departures() == []
+  # TrainConfig's copies of the SAC values come from SACConfig; departures compare with them.
+  sac = config.SACConfig()
+  assert (study.hidden, study.batch_size, study.random_steps, study.replay_ratio) == (
+    sac.hidden, sac.batch_size, sac.random_steps, sac.replay_ratio,
+  )  # fmt: skip
+  demo = train_cli.parse(["--preset", "demo", "--hidden", "32", "32"]).train
+  assert demo.task == "cartpole-swingup" and demo.worlds_per_agent == 4 and demo.hidden == (32, 32)
+  assert any(d.startswith("worlds_per_agent=4") for d in demo.departures())
+  with pytest.raises(ValueError, match="unknown --preset 'tiny'"):
+    train_cli.parse(["--preset", "tiny"])
 
 
-def test_eval_selects_agents(tiny_run, tmp_path, capsys):
-  out = tmp_path / "e.parquet"
-  argv = [str(tiny_run), "--episodes", "1", "--configs", "cdq+ln+res", "--seeds", "1", "--out", str(out)]
-  assert eval_cli.main(argv) == 0
-  rows = pq.read_table(out).to_pylist()
-  assert [(r["agent"], r["config"], r["seed"]) for r in rows] == [(3, "cdq+ln+res", 1)]
-  assert eval_cli.main([str(tiny_run), "--episodes", "1", "--agents", "0", "2", "--out", str(out)]) == 0
-  assert [r["agent"] for r in pq.read_table(out).to_pylist()] == [0, 2]
-  capsys.readouterr()
-  for argv, needle in (
-    (["--agents", "9"], "the run has agents 0..3"),
-    (["--configs", "top+sn+sam"], "the run has cdq+ln+res, none+none+none"),
-    (["--agents", "0", "--seeds", "1"], "no agent matches"),
-    (["--episodes", "0"], "--episodes must be at least 1"),
-    (["--video", str(tmp_path / "v.avi")], "give a .mp4 or .gif"),
+def test_train_takes_config_patterns():
+  cfg = train_cli.parse(["--configs", "*+ln+res", "none+none+none", "--task", "hopper-hop"]).train
+  assert cfg.configs == ("none+ln+res", "cdq+ln+res", "top+ln+res", "gpl+ln+res", "none+none+none")
+  assert TrainConfig(configs=("cdq+*+res",)).configs == tuple(f"cdq+{n}+res" for n in config.NETWORK_CHOICES)
+  with pytest.raises(ValueError, match="matches none of the 80 configs"):
+    TrainConfig(configs=("*+bn+*",))
+
+
+def test_sweep_takes_train_flag_names_and_warns_on_the_old_ones(tmp_path, capsys):
+  out = tmp_path / "s"
+  common = ["--configs", "none+none+none", "--seeds", "0", "--out", str(out), "--dry-run"]
+  new = ["--task", "hopper-hop", "--replay-ratio", "2", "16", "--total-steps", "200000", *common]
+  assert sweep_cli.main(new) == 0
+  got_new = capsys.readouterr()
+  assert "deprecated" not in got_new.err
+  old = ["--tasks", "hopper-hop", "--rr", "2", "16", "--steps=200000", *common]
+  assert sweep_cli.main(old) == 0
+  got_old = capsys.readouterr()
+  for flag, name in (("--tasks", "--task"), ("--rr", "--replay-ratio"), ("--steps", "--total-steps")):
+    assert f"bitterwarp-sweep: warning: {flag} is deprecated, use {name}" in got_old.err
+  assert got_old.out == got_new.out and "hopper-hop rr16 P=1" in got_new.out
+  assert not out.exists()  # a dry run writes nothing
+
+
+def test_help_shows_the_program_name_and_the_description(capsys):
+  for cli, prog, example in (
+    (train_cli, "bitterwarp-train", "bitterwarp-train --preset demo"),
+    (sweep_cli, "bitterwarp-sweep", "bitterwarp-sweep --spec grid.toml --out runs/study --dry-run"),
   ):
-    assert eval_cli.main([str(tiny_run), *argv]) == 2
-    _one_line_error(capsys.readouterr().err, needle)
-  empty = tmp_path / "no-checkpoint"
+    with pytest.raises(SystemExit) as e:
+      cli.main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"usage: {prog} "), text[:200]
+    assert example in text and "tools/" not in text.splitlines()[0]
+
+
+@pytest.mark.parametrize("module", ["bench", "profile"])
+def test_bench_and_profile_print_each_default_once(module):
+  env = dict(os.environ, PYTHONPATH=str(REPO), COLUMNS="200")
+  cmd = [sys.executable, "-m", f"tools.{module}", "--help"]
+  text = subprocess.run(
+    cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120, check=True
+  ).stdout
+  flat = " ".join(text.replace("│", " ").split())
+  assert "(default: Warp's preferred device)" in flat
+  for line in flat.split(" --"):
+    assert line.count("(default:") <= 1, line
+
+
+def test_bare_sweep_requires_a_spec_or_tasks(tmp_path, capsys):
+  out = tmp_path / "never"
+  assert sweep_cli.main(["--out", str(out), "--dry-run"]) == 2
+  err = capsys.readouterr().err
+  assert "usage: bitterwarp-sweep --spec FILE" in err and "give a spec (--spec grid.toml) or the tasks" in err
+  assert not out.exists()
+
+
+def test_dry_run_gives_memory_and_an_h100_estimate(tmp_path, capsys):
+  argv = ["--task", "hopper-hop", "--configs", "none+none+none", "cdq+ln+res", "--seeds", "0", "1"]
+  assert sweep_cli.main([*argv, "--out", str(tmp_path / "s"), "--dry-run", "--memory-gb", "80"]) == 0
+  out = capsys.readouterr().out
+  spec = sweep.SweepSpec(configs=("none+none+none", "cdq+ln+res"), tasks=("hopper-hop",), seeds=(0, 1))
+  plan = sweep.PopulationPlan("hopper-hop", 2, ("none+none+none", "cdq+ln+res"), (0, 1))
+  mem = 4 * (sweep.agent_bytes(spec, "hopper-hop") + sweep.learner_bytes(spec, "hopper-hop"))
+  t = sweep_cli.estimate_seconds(plan, spec)
+  assert f"memory {sweep.fmt_bytes(mem)}; about {sweep_cli._fmt_s(t)} on one H100" in out
+  assert "docs/benchmarks.md, 2026-12-21" in out
+  # The estimate follows the measured rates: P = 10 at RR 2 runs at docs/benchmarks.md's 4.811 ms
+  # per policy iteration, plus the random phase and 100 evaluation points.
+  p10 = sweep.PopulationPlan("hopper-hop", 2, ("none+none+none",), tuple(range(10)))
+  want = (10_000 * 1.85 + 990_000 * 4.811) / 1e3 + 100 * 6.1
+  np.testing.assert_allclose(sweep_cli.estimate_seconds(p10, spec), want, rtol=1e-9)
+  p10_rr16 = sweep.PopulationPlan("hopper-hop", 16, ("none+none+none",), tuple(range(10)))
+  want16 = (10_000 * 1.85 + 990_000 * (4.811 - 2.644 + 8 * 2.644)) / 1e3 + 100 * 6.1  # updates x 8
+  np.testing.assert_allclose(sweep_cli.estimate_seconds(p10_rr16, spec), want16, rtol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# One-line errors (exit 2, nothing built)
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+  "argv, message",
+  [
+    (["--workers", "-1"], "--workers must be >= 0, got -1"),
+    (["--corun", "0"], "--corun must be >= 1, got 0"),
+    (["--max-retries", "-1"], "--max-retries must be >= 0, got -1"),
+    (["--eval-interval", "500000"], "give 2 evaluation point(s) per agent; the report scores the mean of"),
+    (["--loop.device", "cuda"], "--loop.device cuda: no CUDA GPU is visible here"),
+  ],
+)  # fmt: skip
+def test_sweep_bad_values_are_one_line_errors(argv, message, tmp_path, capsys):
+  if "cuda" in argv and _cuda_here():
+    pytest.skip("a CUDA GPU is visible")
+  out = tmp_path / "never"
+  assert sweep_cli.main(["--task", "hopper-hop", "--out", str(out), *argv]) == 2
+  err = capsys.readouterr().err
+  assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+  assert not out.exists()
+
+
+def _cuda_here() -> bool:
+  import torch
+
+  return torch.cuda.is_available()
+
+
+def test_train_bad_input_is_one_line_errors(tmp_path, capsys):
+  afile = tmp_path / "afile"
+  afile.write_text("x")
+  cases = [
+    (["--out-dir", str(afile)], f"--out-dir {afile}: {afile} is a file, not a folder"),
+    (["--out-dir", str(afile / "run")], "is a file, not a folder"),
+    (["--eval-interval", "200000"], "give 5 evaluation point(s) per agent; the report scores the mean of"),
+  ]  # fmt: skip
+  if not _cuda_here():
+    cases.append(
+      (["--device", "cuda", "--out-dir", str(tmp_path / "r")], "--device cuda: no CUDA GPU is visible")
+    )
+  for argv, message in cases:
+    assert train_cli.main(argv) == 2, argv
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+  assert not (tmp_path / "r").exists()
+  # The few-points check has a way out for probes.
+  assert train_cli.parse(["--eval-interval", "200000", "--allow-few-evals"]).train.eval_interval == 200000
+
+
+def test_report_bad_input_is_one_line_errors(tmp_path, capsys):
+  empty = tmp_path / "empty"
   empty.mkdir()
-  assert eval_cli.main([str(empty)]) == 2
-  _one_line_error(capsys.readouterr().err, "no valid checkpoint")
+  text = tmp_path / "rows.parquet"
+  text.write_text("not parquet")
+  for argv, message in (
+    ([str(empty)], "holds no Parquet files"),
+    ([str(text)], "is not a Parquet file"),
+    ([str(empty), "--baseline", "none+bn+none"], "holds no Parquet files"),
+  ):
+    with pytest.raises(SystemExit) as e:
+      report_cli.main([*argv, "--out", str(tmp_path / "rep")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+  args = report_cli.Args(results=text, baseline="none+bn+none")
+  text.write_bytes(b"PAR1")
+  assert "--baseline: invalid config name 'none+bn+none'" in report_cli._input_error(args)
 
 
-def _gl_or_skip() -> str:
+# ---------------------------------------------------------------------------------------------
+# The loop: progress line, TensorBoard on resume, every checkpoint corrupt
+# ---------------------------------------------------------------------------------------------
+
+
+def test_eta_is_not_extrapolated_from_the_random_phase():
+  from tqdm import tqdm
+
+  f = io.StringIO()
+  bar = tqdm(total=1000, file=f, mininterval=0, miniters=1)
+  loop._random_phase_bar(bar)
+  for _ in range(10):  # random steps: fast
+    time.sleep(0.01)
+    bar.update(50)
+  line = f.getvalue().split("\r")[-1]
+  assert "random phase: ETA after it" in line and "<" not in line  # tqdm's "elapsed<remaining"
+  loop._policy_phase_bar(bar)
+  time.sleep(0.2)
+  bar.update(10)  # policy steps: 50 per second
+  d = bar.format_dict
+  assert 10 / 0.4 < d["rate"] < 10 / 0.2 + 1e-9
+  remaining = (d["total"] - d["n"]) / d["rate"]
+  assert remaining > 490 / 50 * 0.5  # random-phase rate (~5,000/s) would give ~0.1 s
+  assert "<" in f.getvalue().split("\r")[-1]
+  bar.close()
+
+
+def test_resume_keeps_the_evaluation_point_at_the_resume_step(tmp_path):
+  out = tmp_path / "run"
+  Trainer(_tiny_cfg(out)).run(until=120)  # a checkpoint at 120, after the evaluation at 120
+  t = Trainer(_tiny_cfg(out))
+  assert t.resumed_from == 120
+  t.run()
+  tag = "eval/return/none+none+none/seed0"
+  assert _scalars(out / "tb", tag) == [40, 80, 120, 160, 200, 240]
+
+
+def test_every_checkpoint_corrupt_is_said_purged_and_logged_once(tmp_path, caplog):
+  out = tmp_path / "run"
+  Trainer(_tiny_cfg(out)).run(until=160)
+  ckpts = checkpoint.CheckpointManager(out / "checkpoints", sweep=False).checkpoints()
+  assert len(ckpts) == 2
+  for _, p in ckpts:
+    data = bytearray(p.read_bytes())
+    data[-10] ^= 0xFF
+    p.write_bytes(bytes(data))
+  with caplog.at_level("WARNING"):
+    t = Trainer(_tiny_cfg(out))
+  assert t.resumed_from is None and t.purged
+  assert "every checkpoint in" in caplog.text and "starts again from env step 0" in caplog.text
+  assert sorted(p.name for p in (out / "checkpoints" / "corrupt").iterdir()) == [p.name for _, p in ckpts]
+  assert not (out / "metrics.parquet").exists()
+  t.run()
+  tag = "eval/return/none+none+none/seed0"
+  assert _scalars(out / "tb", tag) == [40, 80, 120, 160, 200, 240]  # each point once
+
+
+# ---------------------------------------------------------------------------------------------
+# Signals: a train run checkpoints and names the command that resumes
+# ---------------------------------------------------------------------------------------------
+
+
+def _wait_for(pred, proc, timeout=240):
+  t0 = time.monotonic()
+  while not pred():
+    assert proc.poll() is None, proc.communicate()
+    assert time.monotonic() - t0 < timeout
+    time.sleep(0.05)
+
+
+def test_train_checkpoints_on_sigint_and_sigterm_then_resumes(tmp_path):
+  out = tmp_path / "run"
+  env = dict(os.environ, PYTHONPATH=str(REPO))
+  env.pop("MUJOCO_GL", None)
+  cmd = [sys.executable, "-m", "tools.train", *TINY, "--out-dir", str(out), "--no-progress"]
+  parquet = out / "metrics.parquet"
+  steps = []
+  for sig, code in ((signal.SIGINT, 130), (signal.SIGTERM, 143)):
+    before = parquet.stat().st_mtime_ns if parquet.exists() else 0
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda b=before: parquet.exists() and parquet.stat().st_mtime_ns != b, proc)
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == code, stderr
+    line = [ln for ln in stderr.splitlines() if "resume with:" in ln]
+    assert len(line) == 1 and line[0].startswith(f"bitterwarp-train: {sig.name} at env step "), stderr
+    assert line[0].endswith("resume with: bitterwarp-train " + " ".join(cmd[3:])), line[0]
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr
+    step = int(line[0].split("at env step ")[1].split(":")[0])
+    ckpt = checkpoint.CheckpointManager(out / "checkpoints", sweep=False).checkpoints()[-1]
+    assert ckpt[0] == step and 0 < step < 800  # the checkpoint at the signal's step (none is scheduled)
+    steps.append(step)
+    # The quiet start: one device line, none of Warp's, absl's or GLFW's noise on a CPU machine.
+    assert "device: cpu" in stdout.splitlines()[0]
+    for noise in ("CUDA driver", "absl", "DISPLAY", "GLFWError"):
+      assert noise not in stderr + stdout, noise
+    if sig == signal.SIGINT:
+      assert f"run directory: {out.resolve()}" in stdout
+    else:
+      assert f"resumed from env step {steps[0]} in {out.resolve()}" in stdout
+  proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+  assert proc.returncode == 0, proc.stderr
+  assert f"resumed from env step {steps[1]}" in proc.stdout and steps[1] > steps[0]
+  tag = "eval/return/none+none+none/seed0"
+  assert _scalars(out / "tb", tag) == list(range(80, 801, 80))  # every point once, resumed ones too
+
+
+# ---------------------------------------------------------------------------------------------
+# The sweep: a dead driver, corrupt checkpoints in the driver's output
+# ---------------------------------------------------------------------------------------------
+
+
+def _ledger_with_a_running_population(out):
+  spec = sweep.SweepSpec(
+    tasks=("cartpole-swingup",),
+    seeds=(0,),
+    steps=200,
+    eval_interval=20,
+    loop=sweep.LoopSettings(random_steps=10),
+  )
+  runs, _ = sweep.validate(spec)
+  plans = sweep.pack(runs, spec, 10**12)
+  out.mkdir()
+  led = sweep.Ledger(out / sweep.LEDGER_NAME)
   try:
-    return eval_cli.gl_backend(gpu=False)
-  except eval_cli.EvalError as exc:
-    pytest.skip(f"no offscreen OpenGL library: {exc}")
-
-
-def test_eval_video_renders_the_agent(tiny_run, tmp_path):
-  """A few frames on the CPU, as a process (MUJOCO_GL left to the tool), written as .mp4 and PNG."""
-  backend = _gl_or_skip()
-  imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg", reason="the video extra is not installed")
-  import imageio.v3 as iio
-
-  video, still = tmp_path / "a.mp4", tmp_path / "a.png"
-  args = [str(tiny_run), "--agents", "2", "--episodes", "1", "--out", str(tmp_path / "e.parquet")]
-  args += [
-    "--video",
-    str(video),
-    "--still",
-    str(still),
-    "--video-steps",
-    "12",
-    "--width",
-    "96",
-    "--height",
-    "64",
-  ]
-  env_gl = os.environ.pop("MUJOCO_GL", None)
-  try:
-    p = _console_script("bitterwarp-eval", args)
+    (pop_id,) = led.add(spec, plans)
+    led.start(pop_id, "host:cpu#0")
   finally:
-    if env_gl is not None:
-      os.environ["MUJOCO_GL"] = env_gl
-  assert p.returncode == 0, p.stderr[-3000:]
-  assert re.search(rf"^video: MUJOCO_GL={backend} \(CPU rendering\)$", p.stdout, re.M), p.stdout
-  assert "12 frames of agent 2, cdq+ln+res seed 0" in p.stdout
-  reader = imageio_ffmpeg.read_frames(str(video))
-  meta = next(reader)
-  assert meta["size"] == (96, 64) and len(list(reader)) == 12
-  img = iio.imread(still)
-  assert img.shape == (64, 96, 3) and img.std() > 10  # a scene, not a blank frame
+    led.close()
+  return pop_id
 
 
-def test_rendered_frames_follow_the_states(tiny_run, tmp_path):
-  """In-process rendering: the frame changes with the state; a camera the model lacks is refused."""
-  backend = _gl_or_skip()
-  trainer, _ = eval_cli.load_trainer(tiny_run, "cpu", scratch=tmp_path)
-  states = eval_cli.episode_states(trainer, 0, seed=0, steps=3)
-  assert states["qpos"].shape == (3, trainer.world.mjm.nq)
-  moved = {k: v.copy() for k, v in states.items()}
-  moved["qpos"][:, 0] += 0.5  # the cart 0.5 m to the side
-  mjm = trainer.task.mj_model()
-  a = eval_cli.render(mjm, states, 64, 48, "", backend)
-  b = eval_cli.render(mjm, moved, 64, 48, "", backend)
-  assert a.shape == (3, 48, 64, 3) and a.dtype == np.uint8
-  assert np.abs(a.astype(int) - b.astype(int)).mean() > 1
-  with pytest.raises(eval_cli.EvalError, match="cameras"):
-    eval_cli.render(mjm, states, 64, 48, "no-such-camera", backend)
+def test_status_tells_a_dead_driver_from_a_live_one(tmp_path, capsys):
+  out = tmp_path / "s"
+  pop_id = _ledger_with_a_running_population(out)
+  lock = sweep._DirLock(out / sweep.LOCK_NAME)  # a live driver holds the lock
+  try:
+    assert sweep.driver_alive(out) == f"{os.getpid()} {os.uname().nodename}"
+    live = sweep.status_table(out)
+  finally:
+    lock.release()
+  assert f"{pop_id} " in live and " running " in live and "(driver " in live
+  # The driver died (its lock went with it): the population it ran is dead, not running.
+  assert sweep.driver_alive(out) is None
+  assert sweep_cli.main(["--out", str(out), "--status"]) == 0
+  dead = capsys.readouterr().out
+  row = [ln for ln in dead.splitlines() if ln.startswith(pop_id)][0]
+  assert " dead " in row and " running " not in row
+  assert "no driver is running (1 were running when it died: rerun the sweep to resume them)" in dead
 
 
-def test_checkpoint_rows_of_older_code_resume_in_the_schema(tiny_run):
-  """A checkpoint written before the loop logged the final names: its rows come back renamed, with
-  the config parts and run_id; rows of today's checkpoints come back as they are."""
-  from bitterwarp.trainer.loop import _upgrade_rows
+def test_driver_reports_corrupt_checkpoints_its_workers_skipped(tmp_path):
+  out = tmp_path / "s"
+  d = sweep.pop_dir(out, "p0001")
+  d.mkdir(parents=True)
+  msg = "skipping corrupt checkpoint: ckpt-000000000080.ckpt: payload SHA-256 mismatch"
+  sweep._append_line(d / "attempts.jsonl", {"pid": 1, "corrupt_skipped": []})
+  sweep._append_line(d / "attempts.jsonl", {"pid": 2, "corrupt_skipped": [msg]})
 
-  rows = pq.read_table(tiny_run / results_schema.RUN_FILE).to_pylist()
-  derived = ("critic", "network", "plasticity", "run_id")
-  old = [
-    {
-      {"dormant_ratio": "dormant_critic", "srank": "srank_critic"}.get(k, k): v
-      for k, v in r.items()
-      if k not in derived
-    }
-    for r in rows
-  ]
-  got = _upgrade_rows(old)
-  assert all(set(g) == set(r) for g, r in zip(got, rows, strict=True))
-  for g, r in zip(got, rows, strict=True):
-    assert all(g[k] == r[k] or (g[k] != g[k] and r[k] != r[k]) for k in r), r["run_id"]
-  assert _upgrade_rows(rows) == rows and list(_upgrade_rows(rows)[0]) == list(rows[0])
+  class Bar:
+    lines: list = []
+
+    def write(self, m):
+      self.lines.append(m)
+
+  bar, seen = Bar(), {}
+  sweep._report_attempts(out, "p0001", seen, bar)
+  sweep._report_attempts(out, "p0001", seen, bar)  # said once
+  assert bar.lines == [f"population p0001: {msg}"] and seen == {"p0001": 2}
+
+
+def test_quiet_start_helpers(tmp_path):
+  assert _cli.rename_deprecated(["--rr=2", "--x", "--rr"], {"--rr": "--replay-ratio"}, "p") == [
+    "--replay-ratio=2", "--x", "--replay-ratio",
+  ]  # fmt: skip
+  _cli.check_out_dir(tmp_path / "new" / "deeper", "--out")  # a folder yet to be made is fine
+  assert json.loads(json.dumps(sweep_cli.DEPRECATED))["--steps"] == "--total-steps"

@@ -68,7 +68,7 @@ def spec_file(tmp_path_factory):
 
 def _cmd(spec_file, out, *extra):
   base = [sys.executable, "-m", "bitterwarp.tools.sweep", "--spec", str(spec_file), "--out", str(out)]
-  return [*base, "--no-progress", *extra]
+  return [*base, "--no-progress", "--allow-few-evals", *extra]
 
 
 def _run(cmd, log_path, timeout=420):
@@ -134,7 +134,10 @@ def _spec(**kw):
     (dict(tasks=("cheetah-run",)), r"unknown task 'cheetah-run'; valid tasks: .*hopper-hop"),
     (dict(seeds=(0, 0)), r"seeds repeats a value"),
     (dict(replay_ratios=(0,)), r"replay ratio 0 must be a positive int"),
-    (dict(steps=10), r"no agent would make a single update; raise --steps or lower --loop.random-steps"),
+    (
+      dict(steps=10),
+      r"no agent would make a single update; raise --total-steps or lower --loop.random-steps",
+    ),
     (dict(loop={"device": "cuda:1"}), r"use auto, cpu or cuda"),
     (dict(loop={"overest_states": 20}), r"loop settings: overest_states \(20\) must be <= eval_episodes"),
     (dict(max_pop=-1), r"max_pop must be >= 0"),
@@ -163,7 +166,7 @@ def test_spec_file_keys_checked(tmp_path):
 def test_cli_spec_error_exits_2_and_builds_nothing(tmp_path, capsys):
   out = tmp_path / "never"
   rc = sweep_cli.main(
-    ["--configs", "*+ln+*", "none+xx+none", "--tasks", "cartpole-swingup", "--out", str(out)]
+    ["--configs", "*+ln+*", "none+xx+none", "--task", "cartpole-swingup", "--out", str(out)]
   )
   assert rc == 2
   err = capsys.readouterr().err
@@ -183,7 +186,7 @@ def test_patterns_expand_against_the_80_names():
 def test_packing_respects_max_pop_and_the_memory_plan():
   spec = _spec(configs=("none+none+*",), seeds=(0, 1, 2), max_pop=7)  # 5 configs x 3 seeds
   runs, _ = sweep.validate(spec)
-  per_agent = sweep.agent_bytes(spec, "cartpole-swingup")
+  per_agent = sweep.agent_bytes(spec, "cartpole-swingup") + sweep.learner_bytes(spec, "cartpole-swingup")
   plans = sweep.pack(runs, spec, device_bytes=10**12)  # memory no limit: max_pop decides
   assert [p.n_agents for p in plans] == [6, 6, 3]  # 2 configs x 3 seeds fit 7; 5 configs -> 2, 2, 1
   assert sorted(r.run_id for p in plans for r in p.runs()) == sorted(r.run_id for r in runs)
@@ -192,8 +195,22 @@ def test_packing_respects_max_pop_and_the_memory_plan():
   plans = sweep.pack(runs, spec, device_bytes=2 * (2 * per_agent) + 1)
   assert {p.seeds for p in plans} == {(0, 1), (2,)} and all(len(p.configs) == 1 for p in plans)
   assert len(plans) == 10 and max(p.n_agents for p in plans) == 2
-  with pytest.raises(sweep.SpecError, match=r"lower --loop.replay-capacity, or raise --memory-gb"):
+  with pytest.raises(sweep.SpecError, match=r"--loop.replay-capacity, or raise --memory-gb"):
     sweep.pack(runs, spec, device_bytes=per_agent)
+
+
+def test_memory_plan_counts_the_networks_and_names_real_sizes():
+  """A 4096^3 network does not fit a 4 GB card: the plan says so with the figures (not "0.00 GB")."""
+  spec = _spec(tasks=("hopper-hop",), loop={"hidden": (4096, 4096, 4096)})
+  runs, _ = sweep.validate(spec)
+  learner = sweep.learner_bytes(spec, "hopper-hop")
+  assert learner > 1e9  # ~ 14 copies of 2 x 33.6M weights in float32, and the activations
+  with pytest.raises(
+    sweep.SpecError, match=r"needs 2\.\d+ GB \(replay [\d.]+ kB, networks, optimizer and"
+  ) as e:
+    sweep.pack(runs, spec, device_bytes=4 * 10**9)
+  assert "0.00 GB" not in str(e.value) and "planned per device (50% of 4 GB)" in str(e.value)
+  assert [sweep.fmt_bytes(n) for n in (512, 23_400, 2.58e9)] == ["512 B", "23.4 kB", "2.58 GB"]
 
 
 def test_split_groups_packs_one_population_per_learner_group():
@@ -651,3 +668,53 @@ def test_sweep_written_before_the_study_package_resumes(tmp_path):
   table = sweep.read_results(out)
   assert table.num_rows == 2 * 4  # 2 runs x evaluation points at 80, 160, 240, 320
   assert sorted(set(table["env_steps"].to_pylist())) == [80, 160, 240, 320]
+
+
+@pytest.mark.parametrize("corun", ["1", "2"])
+def test_ctrl_c_checkpoints_the_workers_then_resumes_to_the_reference_results(
+  reference, spec_file, tmp_path, corun
+):
+  """Ctrl-C (SIGINT to the driver's process group, as a terminal sends it) mid-run: each worker
+  checkpoints at its current step and exits 130 with a line saying so, the driver exits 130 with
+  the command that resumes, no failure is counted, and the rerun ends at the reference results."""
+  ref_out, ref_table = reference
+  out, log_path = tmp_path / "sweep", tmp_path / "log.txt"
+  with open(log_path, "wb") as f:
+    proc = subprocess.Popen(
+      _cmd(spec_file, out, "--corun", corun), stdout=f, stderr=subprocess.STDOUT, start_new_session=True
+    )
+  try:
+    t0 = time.monotonic()
+    while not list(out.glob("pops/*/run/checkpoints/ckpt-*.ckpt")):  # a worker is training
+      assert proc.poll() is None, _log_tail(log_path)
+      assert time.monotonic() - t0 < 300
+      time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    assert proc.wait(timeout=180) == 130, _log_tail(log_path)
+  finally:
+    if proc.poll() is None:
+      os.killpg(proc.pid, signal.SIGKILL)
+      proc.wait()
+  text = _log_tail(log_path)
+  assert (
+    "bitterwarp-sweep: SIGINT: running populations checkpointed and stopped; resume with: bitterwarp-sweep "
+    in text
+  )
+  assert "Traceback" not in text
+  stopped = []
+  for log_file in sorted(out.glob("pops/*/worker.log")):  # a co-run worker logs in its first population's
+    lines = [ln for ln in log_file.read_text().splitlines() if ": SIGINT at env step " in ln]
+    for ln in lines:
+      step = int(ln.split("at env step ")[1].split(":")[0])
+      pop = ln.split()[1].rstrip(":")
+      names = _ckpt_names(out / "pops" / pop)
+      assert f"ckpt-{step:012d}.ckpt" in names  # the checkpoint of the signal's step
+      stopped.append(step)
+  assert stopped and all(0 < s < STEPS for s in stopped), stopped
+  led = _ledger(out)
+  try:
+    assert all(p["failures"] == 0 and p["status"] != "running" for p in led.populations())
+  finally:
+    led.close()
+  assert _run(_cmd(spec_file, out), log_path) == 0, _log_tail(log_path)
+  _assert_tables_equal(sweep.read_results(out), ref_table)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+import sys
 from collections.abc import Sequence
 
 import tyro
@@ -50,18 +51,50 @@ class Args:
   """title of the page"""
 
 
+def _input_error(args: Args) -> str:
+  """Why these results cannot make a report, in one line ("" when they can be read)."""
+  from bitterwarp.trainer import config
+
+  for p in args.results:
+    if not p.exists():
+      return f"no results at {p}: pass a train run, a sweep's folder or a results .parquet file"
+    if p.is_dir() and not any(p.rglob("*.parquet")):
+      return f"{p} holds no Parquet files: pass the results that bitterwarp-sweep or bitterwarp-train wrote"
+    if p.is_file():
+      with open(p, "rb") as f:
+        if f.read(4) != b"PAR1":
+          return f"{p} is not a Parquet file: pass a results .parquet file or a folder of them"
+  try:
+    config.parse(args.baseline)
+  except ValueError as exc:
+    return f"--baseline: {exc}"
+  return ""
+
+
+def _fail(msg: str):
+  print(f"bitterwarp-report: error: {msg}", file=sys.stderr)
+  raise SystemExit(2)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   """CLI entry point: writes the report and prints the path of its index.html; returns the exit code."""
   args = tyro.cli(Args, args=argv, prog="bitterwarp-report", description=__doc__.split("\n\n")[0])
   for name in ("reps", "last", "min_runs", "top_k"):
     if getattr(args, name) < 1:
-      raise SystemExit(
-        f"bitterwarp-report: error: --{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}"
-      )
+      _fail(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+  if not args.results:
+    _fail("no results given: pass a train run, a sweep's folder or a results .parquet file")
+  if err := _input_error(args):
+    _fail(err)
   try:
     rows = report.load_results(args.results)
   except (FileNotFoundError, ValueError) as exc:
-    raise SystemExit(f"bitterwarp-report: error: {exc}") from None
+    _fail(str(exc))
+  if args.baseline not in set(rows["config"]):
+    _fail(
+      f"--baseline {args.baseline} is not among the results' configs: "
+      f"{', '.join(sorted(set(rows['config'])))}"
+    )
   opts = report.ReportOptions(
     reps=args.reps,
     seed=args.seed,
