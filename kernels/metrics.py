@@ -11,9 +11,10 @@ Definitions:
   - Dormant neurons (Sokar et al., 2023, "The Dormant Neuron Phenomenon in Deep Reinforcement
     Learning", Def. 3.1): neuron i of a layer with H neurons has score
     s_i = E_b|h_i(x_b)| / ((1/H) sum_j E_b|h_j(x_b)|), and is tau-dormant when s_i <= tau.
-    `DORMANT_TAU` = 0.1 is the value Sokar et al. use in their high replay-ratio setting (their
-    ReDo hyperparameter table: tau = 0.025 for the default setting, 0.1 for high replay ratios);
-    the study runs at replay ratios 2 and 16. Pass `tau` to use another value.
+    `DORMANT_TAU` = 0.025 is the threshold the training loop logs, Sokar et al.'s default
+    setting (their ReDo hyperparameter table: tau = 0.025 by default, 0.1 for high replay
+    ratios). Pass `tau` to use another value. This is the metric's threshold, not ReDo's
+    recycling threshold (`trainer.config.RedoConfig.tau`, 0 for SAC).
   - Feature rank (Kumar et al., 2021, "Implicit Under-Parameterization Inhibits Data-Efficient
     Deep RL"): srank_delta = min{k : sum_{i<=k} sigma_i >= (1 - delta) sum_i sigma_i}, delta = 0.01.
   - TD error mean: the study's overfitting metric is validation TD error / training TD error. We
@@ -29,8 +30,9 @@ from collections.abc import Iterable
 import torch
 import warp as wp
 
-# Sokar et al. (2023), high replay-ratio setting; see the module docstring.
-DORMANT_TAU = 0.1
+# The dormant-neuron metric's threshold: Sokar et al. (2023), default setting; the one definition
+# of the logged value (see the module docstring).
+DORMANT_TAU = 0.025
 # Kumar et al. (2021).
 SRANK_DELTA = 0.01
 # Keeps the dormant score finite for a layer whose activations are all zero (then every neuron is
@@ -218,7 +220,7 @@ def dormant_neurons(activations: torch.Tensor, tau: float = DORMANT_TAU) -> tupl
   Args:
     activations: post-nonlinearity activations of one hidden layer (P, B, H) over a batch of B
       inputs (for CReLU, the concatenated 2H outputs).
-    tau: dormancy threshold on the normalized score; default `DORMANT_TAU` = 0.1 (Sokar et al.).
+    tau: dormancy threshold on the normalized score; default `DORMANT_TAU` = 0.025 (Sokar et al.).
 
   Returns:
     ratio: fraction of dormant neurons per agent (P,) float32.

@@ -35,6 +35,7 @@ def _lazy(module: str, cls: str) -> Callable[..., Task]:
     return getattr(importlib.import_module(f"bitterwarp.tasks.{module}"), cls)(*args, **kwargs)
 
   factory.__qualname__ = f"{module}.{cls}"
+  factory.task_class = lambda: getattr(importlib.import_module(f"bitterwarp.tasks.{module}"), cls)
   return factory
 
 
@@ -80,17 +81,45 @@ def names() -> list[str]:
   return sorted(_REGISTRY)
 
 
+def task_class(name: str) -> type[Task]:
+  """The class of the task `name`, without building the task (its module is imported).
+
+  Raises:
+    KeyError: for an unknown name.
+    TypeError: for a registered factory that is neither a class nor a `functools.partial` of one.
+  """
+  factory = _factory(name)
+  while isinstance(factory, functools.partial):
+    factory = factory.func
+  resolve = getattr(factory, "task_class", None)
+  cls = resolve() if resolve is not None else factory
+  if not isinstance(cls, type):
+    raise TypeError(f"task {name!r}: cannot tell its class from factory {factory!r}")
+  return cls
+
+
+def suite(name: str) -> str:
+  """The suite of the task `name` (its class's `SUITE`, e.g. "dmc" or "metaworld"), without building it."""
+  cls = task_class(name)
+  if not isinstance(getattr(cls, "SUITE", None), str):
+    raise TypeError(f"task {name!r}: {cls.__qualname__} sets no SUITE")
+  return cls.SUITE
+
+
+def _factory(name: str) -> Callable[..., Task]:
+  try:
+    return _REGISTRY[name]
+  except KeyError:
+    raise KeyError(f"unknown task {name!r}; valid tasks: {', '.join(names())}") from None
+
+
 def make(name: str, **kwargs) -> Task:
   """Builds the task `name`; kwargs override its defaults (e.g. nconmax, njmax).
 
   Raises:
     KeyError: for an unknown name, listing the valid ones.
   """
-  try:
-    factory = _REGISTRY[name]
-  except KeyError:
-    raise KeyError(f"unknown task {name!r}; valid tasks: {', '.join(names())}") from None
-  return factory(**kwargs)
+  return _factory(name)(**kwargs)
 
 
-__all__ = ["ObsGroup", "STUDY_DMC", "Task", "TaskSpec", "make", "names", "register"]
+__all__ = ["ObsGroup", "STUDY_DMC", "Task", "TaskSpec", "make", "names", "register", "suite", "task_class"]

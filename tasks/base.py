@@ -70,6 +70,10 @@ class Task:
   """
 
   spec: TaskSpec
+  # The suite the task belongs to ("dmc", "metaworld"): the results table's `suite` column, by
+  # which the report normalizes scores. A class constant, so the registry reads it without building
+  # the task (`tasks.suite`); `DMCTask` and `MetaWorldTask` set it.
+  SUITE: str
 
   def mj_model(self) -> mujoco.MjModel:
     raise NotImplementedError

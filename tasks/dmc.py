@@ -47,6 +47,7 @@ def make_spec(name: str, env, kinds: dict[str, str], nconmax: int, njmax: int) -
 class DMCTask(Task):
   """A dm_control suite task. Subclasses set DOMAIN, TASK, FORCE_KEYS and the kernels."""
 
+  SUITE = "dmc"
   DOMAIN: str = ""
   TASK: str = ""
   FORCE_KEYS: dict[str, str] = {}

@@ -431,6 +431,7 @@ class MetaWorldTask(Task):
     EP_FIELDS: names of the task's own episode constants (columns of `Buffers.ep`).
   """
 
+  SUITE = "metaworld"
   ENV: str = ""
   XML: str = ""
   HAND_LOW: tuple[float, float, float] = (-0.2, 0.55, 0.05)

@@ -33,6 +33,16 @@ def test_unknown_task_lists_names():
     assert name in msg
 
 
+def test_suite_is_the_task_class_field():
+  # The registry reads a task's suite from its class, without building it; a built task agrees.
+  for name in tasks.names():
+    assert tasks.suite(name) == ("metaworld" if name.startswith("mw-") else "dmc"), name
+  assert tasks.make("cartpole-swingup").SUITE == tasks.suite("cartpole-swingup") == "dmc"
+  assert tasks.task_class("cartpole-balance") is Cartpole
+  with pytest.raises(KeyError, match="unknown task 'hopper-jump'"):
+    tasks.suite("hopper-jump")
+
+
 def test_zero_copy_views(device):
   w = _world(device)
   # A Warp write is seen by the torch view without a copy, and vice versa.

@@ -34,12 +34,6 @@ CRITIC_CHOICES = ("none", "cdq", "top", "gpl")
 NETWORK_CHOICES = ("none", "ln", "sn", "wd")
 PLASTICITY_CHOICES = ("none", "res", "crelu", "sam", "redo")
 
-# The dormant-neuron metric's threshold (Sokar et al. 2023, eq. 1: a unit is tau-dormant when its
-# batch-mean |activation|, divided by the layer's mean, is <= tau). Sokar et al. report tau = 0.025
-# as their default for the dormant fraction (and 0.1 in some figures); we log tau = 0.025. This is
-# the metric's threshold, not ReDo's recycling threshold (`RedoConfig.tau`, 0 for SAC).
-DORMANT_TAU = 0.025
-
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:

@@ -33,7 +33,7 @@ Definitions (what each logged column is):
   (target critics, the agent's beta, entropy term; a' ~ pi(s')) on `metric_batch` transitions of
   the validation replay and of the training replay. The ratio is `overfitting`.
 - `dormant_critic`: Sokar et al.'s tau-dormant fraction of all hidden units of both online
-  critics (`kernels.metrics.dormant_ratio`, tau = `trainer.config.DORMANT_TAU` = 0.025) on the
+  critics (`kernels.metrics.dormant_ratio`, tau = `kernels.metrics.DORMANT_TAU` = 0.025) on the
   training batch's (s, a); under CReLU the 2H concatenated outputs are the units.
 - `srank_critic`: Kumar et al.'s srank (delta = 0.01) of the last hidden layer's features
   ([batch, width]) of each critic, averaged over the pair.
@@ -50,19 +50,12 @@ import torch
 
 from bitterwarp.kernels import metrics as km
 from bitterwarp.kernels.world import World
-from bitterwarp.tasks.metaworld import MetaWorldTask
 from bitterwarp.trainer import graphs, prng, targets
-from bitterwarp.trainer.config import DORMANT_TAU
 
 # Counter ranges of the metric draws (the loop's own draws use counters < 2^40).
 METRIC_COUNTER = 3 << 40
 ROLLOUT_COUNTER = 4 << 40
 _ROLLOUT_STRIDE = 1 << 24  # counters per evaluation point in the rollout range
-
-
-def task_suite(task) -> str:
-  """The results table's `suite` of a task: "metaworld" for the MetaWorld tasks, else "dmc"."""
-  return "metaworld" if isinstance(task, MetaWorldTask) else "dmc"
 
 
 def _agent_rows(tensors, P: int) -> list[torch.Tensor]:
@@ -142,7 +135,7 @@ def learner_metrics(learner, state, train_batch, val_batch, counter: int) -> dic
 
   # Dormant units of both critics' hidden layers, and srank of the last one (per critic [2P]).
   feats = [_finite_or_zero(f) for f in learner.critic_features(state, obs, act)]
-  ratio, _ = km.dormant_ratio(feats, tau=DORMANT_TAU)
+  ratio, _ = km.dormant_ratio(feats, tau=km.DORMANT_TAU)
   out["dormant_critic"] = ratio.view(P, 2).mean(dim=1)
   out["srank_critic"] = km.srank(feats[-1]).to(torch.float32).view(P, 2).mean(dim=1)
   out["alpha"] = alpha
@@ -175,7 +168,7 @@ class Evaluator:
       raise ValueError(f"need 0 <= overestimation states ({n_states}) <= eval episodes ({n_episodes})")
     npop = len(agent_seeds)
     self.P, self.n, self.K, self.R, self.gamma = npop, n_episodes, n_states, n_rollouts, gamma
-    self.suite = task_suite(task)
+    self.suite = task.SUITE
     self.cuda_graphs = cuda_graphs
     # Evaluation episodes keyed by (agent seed, episode): independent of the agent's position.
     keys = [s * n_episodes + k for s in agent_seeds for k in range(n_episodes)]

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import torch
 
-from bitterwarp.trainer.config import DORMANT_TAU, AgentConfig
+from bitterwarp.kernels.metrics import DORMANT_TAU
+from bitterwarp.trainer.config import AgentConfig
 
 
 class NoSchedule:

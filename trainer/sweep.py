@@ -819,8 +819,8 @@ def pop_dir(out: str | os.PathLike, pop_id: str) -> Path:
 
 
 def suite_of(task: str) -> str:
-  """'metaworld' for the MetaWorld tasks (registered as mw-<name>), else 'dmc'."""
-  return "metaworld" if task.startswith("mw-") else "dmc"
+  """The suite of the registered task `task` (its class's `SUITE`: "dmc" or "metaworld")."""
+  return tasks.suite(task)
 
 
 def result_table(rows: Sequence[dict], pop_id: str) -> pa.Table:
