@@ -43,6 +43,7 @@ they are the task's `state_arrays` and are copied from the pool on reset (`reset
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.util
 import os
 import weakref
@@ -633,10 +634,79 @@ class MetaWorldTask(Task):
     """The task's part of `reset_model`: objects and goal from `b.rand_vec` into the pool slots."""
     raise NotImplementedError
 
+  def launch_reward(self, world, kernel, model=(), data=(), action: bool = True) -> None:
+    """Launches a task's reward kernel over the world with the inputs every reward reads.
+
+    The kernel's parameters are, in order: Model: tcp_sites, pad_bodies, init_tcp, then `model`;
+    Data in: xpos, site_xpos, the action (unless `action` is False), obs, goal, obj_init, then
+    `data`; Data out: reward, success.
+    """
+    d, b = world.d, self.buffers(world)
+    acts = [world.actions] if action else []
+    wp.launch(
+      kernel,
+      dim=world.nworld,
+      inputs=[
+        self.tcp_sites,
+        self.pad_bodies,
+        wp.vec3(*np.asarray(self.init_tcp, dtype=np.float32)),
+        *model,
+        d.xpos,
+        d.site_xpos,
+        *acts,
+        world.obs,
+        b.goal,
+        b.obj_init,
+        *data,
+      ],
+      outputs=[world.reward, world.success],
+      device=world.device,
+    )
+
+
+def launch_place(world, kernel, model, slots: wp.array, b: Buffers, outputs=()) -> None:
+  """Launches a task's placement kernel on the pool slots.
+
+  The kernel's parameters are, in order: Model: `model`; Data in: slots, rand_vec; Data out: the
+  pool's qpos and qvel, goal, obj_init, then `outputs`.
+  """
+  wp.launch(
+    kernel,
+    dim=world.nworld,
+    inputs=[*model, slots, b.rand_vec],
+    outputs=[world.pool.d.qpos, world.pool.d.qvel, b.goal, b.obj_init, *outputs],
+    device=world.device,
+  )
+
 
 # ---------------------------------------------------------------------------------------------
 # The puck tasks' placement (reach, push): `_set_obj_xyz` on the free joint at qpos[9:12].
 # ---------------------------------------------------------------------------------------------
+
+
+@wp.func
+def set_obj_xyz(
+  # Model:
+  obj_qposadr: int,
+  obj_dofadr: int,
+  # Data in:
+  worldid: int,
+  obj: wp.vec3,
+  goal: wp.vec3,
+  # Data out:
+  qpos_out: wp.array2d[float],
+  qvel_out: wp.array2d[float],
+  goal_out: wp.array[wp.vec3],
+  obj_init_out: wp.array[wp.vec3],
+):
+  """`_set_obj_xyz(obj)` on the free joint at obj_qposadr/obj_dofadr (position only, velocity
+  zeroed; the settled orientation stays), then the episode's goal and `obj_init_pos`."""
+  for i in range(3):
+    qpos_out[worldid, obj_qposadr + i] = obj[i]
+  for i in range(6):
+    qvel_out[worldid, obj_dofadr + i] = 0.0
+  goal_out[worldid] = goal
+  obj_init_out[worldid] = obj
 
 
 @wp.kernel(enable_backward=False)
@@ -664,23 +734,12 @@ def _place_puck(
   if goal_z_from_obj:
     obj[2] = obj_z
     goal[2] = obj_z
-  for i in range(3):
-    qpos_out[worldid, obj_qposadr + i] = obj[i]
-  for i in range(6):
-    qvel_out[worldid, obj_dofadr + i] = 0.0
-  goal_out[worldid] = goal
-  obj_init_out[worldid] = obj
+  set_obj_xyz(obj_qposadr, obj_dofadr, worldid, obj, goal, qpos_out, qvel_out, goal_out, obj_init_out)
 
 
 def place_puck(world, slots: wp.array, b: Buffers, goal_z_from_obj: bool, obj_z: float):
   """Launches `_place_puck` on the pool (the joint is metaworld's hard-coded qpos[9:12])."""
-  wp.launch(
-    _place_puck,
-    dim=world.nworld,
-    inputs=[9, 9, float(obj_z), goal_z_from_obj, slots, b.rand_vec],
-    outputs=[world.pool.d.qpos, world.pool.d.qvel, b.goal, b.obj_init],
-    device=world.device,
-  )
+  launch_place(world, _place_puck, [9, 9, float(obj_z), goal_z_from_obj], slots, b)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -750,3 +809,93 @@ def gripper_caging_reward(
     reach = long_tail(tcp_to_obj, 0.0, object_reach_radius, reach_margin)
     caging_and_gripping = (caging_and_gripping + reach) / 2.0
   return caging_and_gripping
+
+
+# ---------------------------------------------------------------------------------------------
+# The reward of push and hand-insert: an object to the goal, caged with the same parameters
+# ---------------------------------------------------------------------------------------------
+
+# How `object_to_goal_reward` combines the caging term og and the in-place term ip (metaworld's
+# `compute_reward` of each task): push's reward = 2 og, then, with the object at the tcp and the
+# gripper open, reward += 1 + reward + 5 ip; hand-insert's reward = hamacher(og, ip), then
+# reward += 1 + 7 ip.
+COMBINE_PUSH, COMBINE_INSERT = "push", "insert"
+OBJECT_TO_GOAL_RADIUS = 0.05  # `TARGET_RADIUS`: the reward's override to 10 and the success test
+
+
+@functools.cache
+def object_to_goal_reward(combine: str):
+  """The reward kernel of push (`COMBINE_PUSH`) and hand-insert (`COMBINE_INSERT`).
+
+  in_place = long_tail(|obj - goal|, (0, 0.05), margin=|obj_init - goal|); og =
+  `_gripper_caging_reward(action, obj, object_reach_radius=0.01, obj_radius=0.015,
+  pad_success_thresh=0.05, xz_thresh=0.005, high_density=True)`; the two combine as
+  `COMBINE_PUSH`/`COMBINE_INSERT` say; reward = 10 once |obj - goal| < 0.05, success is
+  |obj - goal| <= 0.05. The object is read from the clipped observation, the goal from
+  `_target_pos`. Parameters as `MetaWorldTask.launch_reward` passes them.
+  """
+  if combine not in (COMBINE_PUSH, COMBINE_INSERT):
+    raise ValueError(f"unknown combine {combine!r}")
+
+  @wp.kernel(module="unique", enable_backward=False)
+  def reward_kernel(
+    # Model:
+    tcp_sites: wp.vec2i,
+    pad_bodies: wp.vec2i,
+    init_tcp: wp.vec3,
+    # Data in:
+    xpos_in: wp.array2d[wp.vec3],
+    site_xpos_in: wp.array2d[wp.vec3],
+    action_in: wp.array2d[float],
+    obs_in: wp.array2d[float],
+    goal_in: wp.array[wp.vec3],
+    obj_init_in: wp.array[wp.vec3],
+    # Data out:
+    reward_out: wp.array[float],
+    success_out: wp.array[float],
+  ):
+    worldid = wp.tid()
+    obj = wp.vec3(obs_in[worldid, 4], obs_in[worldid, 5], obs_in[worldid, 6])
+    tcp_opened = obs_in[worldid, 3]
+    tcp = tcp_center(tcp_sites, worldid, site_xpos_in)
+    target = goal_in[worldid]
+    obj_init = obj_init_in[worldid]
+    tcp_to_obj = wp.length(obj - tcp)
+    target_to_obj = wp.length(obj - target)
+    target_to_obj_init = wp.length(obj_init - target)
+    in_place = long_tail(target_to_obj, 0.0, wp.static(OBJECT_TO_GOAL_RADIUS), target_to_obj_init)
+    object_grasped = gripper_caging_reward(
+      action_in[worldid, 3],
+      obj,
+      obj_init,
+      init_tcp,
+      tcp,
+      xpos_in[worldid, pad_bodies[0]],
+      xpos_in[worldid, pad_bodies[1]],
+      0.015,
+      0.05,
+      0.01,
+      0.005,
+      1.0,
+      True,
+      False,
+    )
+    near = tcp_to_obj < 0.02 and tcp_opened > 0.0
+    reward = float(0.0)  # noqa: UP018 - assigned in the variant's branch
+    if wp.static(combine == COMBINE_PUSH):
+      reward = 2.0 * object_grasped
+      if near:
+        reward += 1.0 + reward + 5.0 * in_place
+    else:
+      reward = hamacher_product(object_grasped, in_place)
+      if near:
+        reward += 1.0 + 7.0 * in_place
+    if target_to_obj < wp.static(OBJECT_TO_GOAL_RADIUS):
+      reward = 10.0
+    reward_out[worldid] = reward
+    success = float(0.0)
+    if target_to_obj <= wp.static(OBJECT_TO_GOAL_RADIUS):
+      success = 1.0
+    success_out[worldid] = success
+
+  return reward_kernel

@@ -214,31 +214,8 @@ class CoffeePush(mw.MetaWorldTask):
     )
 
   def place(self, world, slots, b):
-    wp.launch(
-      _place,
-      dim=world.nworld,
-      inputs=[self.machine_body, wp.vec3(*MACHINE_OFFSET), slots, b.rand_vec],
-      outputs=[world.pool.d.qpos, world.pool.d.qvel, b.goal, b.obj_init, b.body_pos],
-      device=world.device,
-    )
+    model = [self.machine_body, wp.vec3(*MACHINE_OFFSET)]
+    mw.launch_place(world, _place, model, slots, b, outputs=[b.body_pos])
 
   def reward(self, world):
-    d = world.d
-    b = self.buffers(world)
-    wp.launch(
-      _reward,
-      dim=world.nworld,
-      inputs=[
-        self.tcp_sites,
-        self.pad_bodies,
-        wp.vec3(*self.init_tcp.astype("float32")),
-        d.xpos,
-        d.site_xpos,
-        world.actions,
-        world.obs,
-        b.goal,
-        b.obj_init,
-      ],
-      outputs=[world.reward, world.success],
-      device=world.device,
-    )
+    self.launch_reward(world, _reward)

@@ -71,12 +71,7 @@ def _place(
   if not slots_in[worldid]:
     return
   obj = wp.vec3(rand_vec_in[worldid, 0], rand_vec_in[worldid, 1], rand_vec_in[worldid, 2])
-  for i in range(3):
-    qpos_out[worldid, obj_qposadr + i] = obj[i]
-  for i in range(6):
-    qvel_out[worldid, obj_dofadr + i] = 0.0
-  goal_out[worldid] = goal
-  obj_init_out[worldid] = obj
+  mw.set_obj_xyz(obj_qposadr, obj_dofadr, worldid, obj, goal, qpos_out, qvel_out, goal_out, obj_init_out)
 
 
 @wp.kernel(enable_backward=False)
@@ -87,13 +82,13 @@ def _reward(
   init_tcp: wp.vec3,
   nail_qposadr: int,
   # Data in:
-  qpos_in: wp.array2d[float],
   xpos_in: wp.array2d[wp.vec3],
   site_xpos_in: wp.array2d[wp.vec3],
   action_in: wp.array2d[float],
   obs_in: wp.array2d[float],
   goal_in: wp.array[wp.vec3],
   obj_init_in: wp.array[wp.vec3],
+  qpos_in: wp.array2d[float],
   # Data out:
   reward_out: wp.array[float],
   success_out: wp.array[float],
@@ -165,33 +160,7 @@ class Hammer(mw.MetaWorldTask):
     self.goal = self.settled.site_xpos[self.ids("site", "goal")[0]].copy()
 
   def place(self, world, slots, b):
-    wp.launch(
-      _place,
-      dim=world.nworld,
-      inputs=[9, 9, wp.vec3(*self.goal.astype(np.float32)), slots, b.rand_vec],
-      outputs=[world.pool.d.qpos, world.pool.d.qvel, b.goal, b.obj_init],
-      device=world.device,
-    )
+    mw.launch_place(world, _place, [9, 9, wp.vec3(*self.goal.astype(np.float32))], slots, b)
 
   def reward(self, world):
-    d = world.d
-    b = self.buffers(world)
-    wp.launch(
-      _reward,
-      dim=world.nworld,
-      inputs=[
-        self.tcp_sites,
-        self.pad_bodies,
-        wp.vec3(*self.init_tcp.astype(np.float32)),
-        self.nail_qposadr,
-        d.qpos,
-        d.xpos,
-        d.site_xpos,
-        world.actions,
-        world.obs,
-        b.goal,
-        b.obj_init,
-      ],
-      outputs=[world.reward, world.success],
-      device=world.device,
-    )
+    self.launch_reward(world, _reward, model=[self.nail_qposadr], data=[world.d.qpos])

@@ -50,7 +50,6 @@ import warp as wp
 
 from bitterwarp.tasks import metaworld as mw
 
-_TARGET_RADIUS = 0.05
 # init_config["obj_init_pos"][2]: the block's starting height, every episode.
 _OBJ_INIT_Z = 0.05
 # `_set_obj_xyz` hard-codes the block's free joint at qpos[9:12] / qvel[9:15].
@@ -79,67 +78,10 @@ def _place(
     return
   obj = wp.vec3(rand_vec_in[worldid, 0], rand_vec_in[worldid, 1], obj_z)
   goal = wp.vec3(rand_vec_in[worldid, 3], rand_vec_in[worldid, 4], rand_vec_in[worldid, 5])
-  for i in range(3):
-    qpos_out[worldid, obj_qposadr + i] = obj[i]
-  for i in range(6):
-    qvel_out[worldid, obj_dofadr + i] = 0.0
-  goal_out[worldid] = goal
-  obj_init_out[worldid] = obj
+  mw.set_obj_xyz(obj_qposadr, obj_dofadr, worldid, obj, goal, qpos_out, qvel_out, goal_out, obj_init_out)
 
 
-@wp.kernel(enable_backward=False)
-def _reward(
-  # Model:
-  tcp_sites: wp.vec2i,
-  pad_bodies: wp.vec2i,
-  init_tcp: wp.vec3,
-  # Data in:
-  xpos_in: wp.array2d[wp.vec3],
-  site_xpos_in: wp.array2d[wp.vec3],
-  action_in: wp.array2d[float],
-  obs_in: wp.array2d[float],
-  goal_in: wp.array[wp.vec3],
-  obj_init_in: wp.array[wp.vec3],
-  # Data out:
-  reward_out: wp.array[float],
-  success_out: wp.array[float],
-):
-  worldid = wp.tid()
-  obj = wp.vec3(obs_in[worldid, 4], obs_in[worldid, 5], obs_in[worldid, 6])
-  tcp_opened = obs_in[worldid, 3]
-  tcp = mw.tcp_center(tcp_sites, worldid, site_xpos_in)
-  target = goal_in[worldid]
-  obj_init = obj_init_in[worldid]
-  target_to_obj = wp.length(obj - target)
-  target_to_obj_init = wp.length(obj_init - target)
-  in_place = mw.long_tail(target_to_obj, 0.0, _TARGET_RADIUS, target_to_obj_init)
-  object_grasped = mw.gripper_caging_reward(
-    action_in[worldid, 3],
-    obj,
-    obj_init,
-    init_tcp,
-    tcp,
-    xpos_in[worldid, pad_bodies[0]],
-    xpos_in[worldid, pad_bodies[1]],
-    0.015,
-    0.05,
-    0.01,
-    0.005,
-    1.0,
-    True,
-    False,
-  )
-  reward = mw.hamacher_product(object_grasped, in_place)
-  tcp_to_obj = wp.length(obj - tcp)
-  if tcp_to_obj < 0.02 and tcp_opened > 0.0:
-    reward += 1.0 + 7.0 * in_place
-  if target_to_obj < _TARGET_RADIUS:
-    reward = 10.0
-  reward_out[worldid] = reward
-  success = float(0.0)
-  if target_to_obj <= _TARGET_RADIUS:
-    success = 1.0
-  success_out[worldid] = success
+_reward = mw.object_to_goal_reward(mw.COMBINE_INSERT)
 
 
 class HandInsert(mw.MetaWorldTask):
@@ -162,31 +104,7 @@ class HandInsert(mw.MetaWorldTask):
     world.m.opt.disableflags |= mjw.DisableBit.NATIVECCD
 
   def place(self, world, slots, b):
-    wp.launch(
-      _place,
-      dim=world.nworld,
-      inputs=[_OBJ_QPOSADR, _OBJ_DOFADR, _OBJ_INIT_Z, slots, b.rand_vec],
-      outputs=[world.pool.d.qpos, world.pool.d.qvel, b.goal, b.obj_init],
-      device=world.device,
-    )
+    mw.launch_place(world, _place, [_OBJ_QPOSADR, _OBJ_DOFADR, _OBJ_INIT_Z], slots, b)
 
   def reward(self, world):
-    d = world.d
-    b = self.buffers(world)
-    wp.launch(
-      _reward,
-      dim=world.nworld,
-      inputs=[
-        self.tcp_sites,
-        self.pad_bodies,
-        wp.vec3(*np.asarray(self.init_tcp, dtype=np.float32)),
-        d.xpos,
-        d.site_xpos,
-        world.actions,
-        world.obs,
-        b.goal,
-        b.obj_init,
-      ],
-      outputs=[world.reward, world.success],
-      device=world.device,
-    )
+    self.launch_reward(world, _reward)

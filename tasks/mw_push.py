@@ -27,66 +27,9 @@ Oddities kept as metaworld has them:
 - success uses `<=`, the reward's override `<`.
 """
 
-import warp as wp
-
 from bitterwarp.tasks import metaworld as mw
 
-_TARGET_RADIUS = 0.05
-
-
-@wp.kernel(enable_backward=False)
-def _reward(
-  # Model:
-  tcp_sites: wp.vec2i,
-  pad_bodies: wp.vec2i,
-  init_tcp: wp.vec3,
-  # Data in:
-  xpos_in: wp.array2d[wp.vec3],
-  site_xpos_in: wp.array2d[wp.vec3],
-  action_in: wp.array2d[float],
-  obs_in: wp.array2d[float],
-  goal_in: wp.array[wp.vec3],
-  obj_init_in: wp.array[wp.vec3],
-  # Data out:
-  reward_out: wp.array[float],
-  success_out: wp.array[float],
-):
-  worldid = wp.tid()
-  obj = wp.vec3(obs_in[worldid, 4], obs_in[worldid, 5], obs_in[worldid, 6])
-  tcp_opened = obs_in[worldid, 3]
-  tcp = mw.tcp_center(tcp_sites, worldid, site_xpos_in)
-  target = goal_in[worldid]
-  obj_init = obj_init_in[worldid]
-  tcp_to_obj = wp.length(obj - tcp)
-  target_to_obj = wp.length(obj - target)
-  target_to_obj_init = wp.length(obj_init - target)
-  in_place = mw.long_tail(target_to_obj, 0.0, _TARGET_RADIUS, target_to_obj_init)
-  object_grasped = mw.gripper_caging_reward(
-    action_in[worldid, 3],
-    obj,
-    obj_init,
-    init_tcp,
-    tcp,
-    xpos_in[worldid, pad_bodies[0]],
-    xpos_in[worldid, pad_bodies[1]],
-    0.015,
-    0.05,
-    0.01,
-    0.005,
-    1.0,
-    True,
-    False,
-  )
-  reward = 2.0 * object_grasped
-  if tcp_to_obj < 0.02 and tcp_opened > 0.0:
-    reward += 1.0 + reward + 5.0 * in_place
-  if target_to_obj < _TARGET_RADIUS:
-    reward = 10.0
-  reward_out[worldid] = reward
-  success = float(0.0)
-  if target_to_obj <= _TARGET_RADIUS:
-    success = 1.0
-  success_out[worldid] = success
+_reward = mw.object_to_goal_reward(mw.COMBINE_PUSH)
 
 
 class Push(mw.MetaWorldTask):
@@ -111,22 +54,4 @@ class Push(mw.MetaWorldTask):
     mw.place_puck(world, slots, b, goal_z_from_obj=True, obj_z=self.obj_z)
 
   def reward(self, world):
-    d = world.d
-    b = self.buffers(world)
-    wp.launch(
-      _reward,
-      dim=world.nworld,
-      inputs=[
-        self.tcp_sites,
-        self.pad_bodies,
-        wp.vec3(*self.init_tcp.astype("float32")),
-        d.xpos,
-        d.site_xpos,
-        world.actions,
-        world.obs,
-        b.goal,
-        b.obj_init,
-      ],
-      outputs=[world.reward, world.success],
-      device=world.device,
-    )
+    self.launch_reward(world, _reward)

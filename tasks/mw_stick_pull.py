@@ -100,8 +100,8 @@ def _reward(
   # Model:
   tcp_sites: wp.vec2i,
   pad_bodies: wp.vec2i,
-  stick_end_site: int,
   init_tcp: wp.vec3,
+  stick_end_site: int,
   # Data in:
   xpos_in: wp.array2d[wp.vec3],
   site_xpos_in: wp.array2d[wp.vec3],
@@ -197,39 +197,8 @@ class StickPull(mw.MetaWorldTask):
     self.obj_init = self.settled.xpos[self.ids("body", "object")[0]].copy()
 
   def place(self, world, slots, b):
-    wp.launch(
-      _place,
-      dim=world.nworld,
-      inputs=[
-        STICK_Z,
-        wp.vec2(*THERMOS_QPOS),
-        wp.vec3(*self.obj_init.astype(np.float32)),
-        slots,
-        b.rand_vec,
-      ],
-      outputs=[world.pool.d.qpos, world.pool.d.qvel, b.goal, b.obj_init, b.ep],
-      device=world.device,
-    )
+    model = [STICK_Z, wp.vec2(*THERMOS_QPOS), wp.vec3(*self.obj_init.astype(np.float32))]
+    mw.launch_place(world, _place, model, slots, b, outputs=[b.ep])
 
   def reward(self, world):
-    d = world.d
-    b = self.buffers(world)
-    wp.launch(
-      _reward,
-      dim=world.nworld,
-      inputs=[
-        self.tcp_sites,
-        self.pad_bodies,
-        self.stick_end_site,
-        wp.vec3(*self.init_tcp.astype("float32")),
-        d.xpos,
-        d.site_xpos,
-        world.actions,
-        world.obs,
-        b.goal,
-        b.obj_init,
-        b.ep,
-      ],
-      outputs=[world.reward, world.success],
-      device=world.device,
-    )
+    self.launch_reward(world, _reward, model=[self.stick_end_site], data=[self.buffers(world).ep])

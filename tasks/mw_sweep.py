@@ -38,7 +38,6 @@ Oddities kept as metaworld has them:
   visual only.
 """
 
-import numpy as np
 import warp as wp
 
 from bitterwarp.tasks import metaworld as mw
@@ -71,12 +70,8 @@ def _place(
   if not slots_in[worldid]:
     return
   obj = wp.vec3(rand_vec_in[worldid, 0], rand_vec_in[worldid, 1], _OBJ_Z)
-  for i in range(3):
-    qpos_out[worldid, obj_qposadr + i] = obj[i]
-  for i in range(6):
-    qvel_out[worldid, obj_dofadr + i] = 0.0
-  goal_out[worldid] = wp.vec3(_GOAL_X, obj[1], _GOAL_Z)
-  obj_init_out[worldid] = obj
+  goal = wp.vec3(_GOAL_X, obj[1], _GOAL_Z)
+  mw.set_obj_xyz(obj_qposadr, obj_dofadr, worldid, obj, goal, qpos_out, qvel_out, goal_out, obj_init_out)
 
 
 @wp.func
@@ -165,30 +160,7 @@ class Sweep(mw.MetaWorldTask):
     assert (m.jnt_qposadr[jnt], m.jnt_dofadr[jnt]) == (9, 9), "the block's free joint moved"
 
   def place(self, world, slots, b):
-    wp.launch(
-      _place,
-      dim=world.nworld,
-      inputs=[9, 9, slots, b.rand_vec],
-      outputs=[world.pool.d.qpos, world.pool.d.qvel, b.goal, b.obj_init],
-      device=world.device,
-    )
+    mw.launch_place(world, _place, [9, 9], slots, b)
 
   def reward(self, world):
-    d = world.d
-    b = self.buffers(world)
-    wp.launch(
-      _reward,
-      dim=world.nworld,
-      inputs=[
-        self.tcp_sites,
-        self.pad_bodies,
-        wp.vec3(*self.init_tcp.astype(np.float32)),
-        d.xpos,
-        d.site_xpos,
-        world.obs,
-        b.goal,
-        b.obj_init,
-      ],
-      outputs=[world.reward, world.success],
-      device=world.device,
-    )
+    self.launch_reward(world, _reward, action=False)  # sweep's caging ignores the gripper action
