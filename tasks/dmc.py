@@ -150,6 +150,43 @@ def randomize_joints(
   return state
 
 
+@wp.func
+def reset_to_qpos0(
+  # Model:
+  qpos0: wp.array[float],
+  # Data in:
+  worldid: int,
+  # Data out:
+  qpos_out: wp.array2d[float],
+  qvel_out: wp.array2d[float],
+  act_out: wp.array2d[float],
+):
+  """`physics.reset()` of one world's row: qpos0, zero velocity and activation."""
+  for i in range(qpos_out.shape[1]):
+    qpos_out[worldid, i] = qpos0[i]
+  for i in range(qvel_out.shape[1]):
+    qvel_out[worldid, i] = 0.0
+  for i in range(act_out.shape[1]):
+    act_out[worldid, i] = 0.0
+
+
+def launch_initial(world, kernel, model, slots: wp.array, offset: int, outputs=None) -> None:
+  """Launches an initial-state kernel over the world.
+
+  The kernel's parameters are, in order: Model: `model`; Data in: seed, offset, slots, episode,
+  key (the world's, for `world_rng`); Data out: `outputs`, by default the pool's qpos, qvel, act.
+  """
+  if outputs is None:
+    outputs = [world.pool_qpos, world.pool_qvel, world.pool_act]
+  wp.launch(
+    kernel,
+    dim=world.nworld,
+    inputs=[*model, world.rng_seed, offset, slots, world.episode, world.rng_key],
+    outputs=outputs,
+    device=world.device,
+  )
+
+
 @wp.kernel(enable_backward=False)
 def _randomized_joints_initial(
   # Model:
@@ -172,36 +209,15 @@ def _randomized_joints_initial(
   worldid = wp.tid()
   if not slots_in[worldid]:
     return
-  for i in range(qpos_out.shape[1]):
-    qpos_out[worldid, i] = qpos0[i]
-  for i in range(qvel_out.shape[1]):
-    qvel_out[worldid, i] = 0.0
-  for i in range(act_out.shape[1]):
-    act_out[worldid, i] = 0.0
+  reset_to_qpos0(qpos0, worldid, qpos_out, qvel_out, act_out)
   state = world_rng(seed_in[worldid], key_in[worldid], episode_in[worldid] + offset, 0)
   randomize_joints(jnt_type, jnt_limited, jnt_range, jnt_qposadr, worldid, state, qpos_out)
 
 
 def sample_randomized_joints(world, table: JointTable, slots: wp.array, offset: int) -> None:
   """Pool slots <- qpos0 with randomize_limited_and_rotational_joints, zero qvel and act."""
-  wp.launch(
-    _randomized_joints_initial,
-    dim=world.nworld,
-    inputs=[
-      table.jnt_type,
-      table.jnt_limited,
-      table.jnt_range,
-      table.jnt_qposadr,
-      table.qpos0,
-      world.rng_seed,
-      offset,
-      slots,
-      world.episode,
-      world.rng_key,
-    ],
-    outputs=[world.pool_qpos, world.pool_qvel, world.pool_act],
-    device=world.device,
-  )
+  model = [table.jnt_type, table.jnt_limited, table.jnt_range, table.jnt_qposadr, table.qpos0]
+  launch_initial(world, _randomized_joints_initial, model, slots, offset)
 
 
 @wp.kernel(enable_backward=False)

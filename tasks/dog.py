@@ -56,7 +56,7 @@ import warp as wp
 from bitterwarp.kernels import contacts
 from bitterwarp.kernels.rng import world_rng
 from bitterwarp.tasks import rewards
-from bitterwarp.tasks.dmc import JNT_HINGE, DMCTask
+from bitterwarp.tasks.dmc import JNT_HINGE, DMCTask, launch_initial, reset_to_qpos0
 
 _STAND_HEIGHT_FRACTION = 0.9
 _MIN_UPRIGHT_COSINE = float(np.cos(np.deg2rad(30.0)))
@@ -195,10 +195,7 @@ def _initial(
   worldid = wp.tid()
   if not slots_in[worldid]:
     return
-  for i in range(qpos_out.shape[1]):
-    qpos_out[worldid, i] = qpos0[i]
-  for i in range(qvel_out.shape[1]):
-    qvel_out[worldid, i] = 0.0
+  reset_to_qpos0(qpos0, worldid, qpos_out, qvel_out, act_out)  # act is drawn below
   state = world_rng(seed_in[worldid], key_in[worldid], episode_in[worldid] + offset, 0)
   azimuth = 2.0 * wp.pi * wp.randf(state)
   qpos_out[worldid, root_qposadr + 3] = wp.cos(0.5 * azimuth)
@@ -315,19 +312,4 @@ class Dog(DMCTask):
 
   def sample_initial(self, world, slots, offset):
     k = self.kept(world)
-    wp.launch(
-      _initial,
-      dim=world.nworld,
-      inputs=[
-        k.qpos0,
-        k.ctrlrange,
-        self.root_qposadr,
-        world.rng_seed,
-        offset,
-        slots,
-        world.episode,
-        world.rng_key,
-      ],
-      outputs=[world.pool_qpos, world.pool_qvel, world.pool_act],
-      device=world.device,
-    )
+    launch_initial(world, _initial, [k.qpos0, k.ctrlrange, self.root_qposadr], slots, offset)

@@ -41,7 +41,7 @@ import warp as wp
 from bitterwarp.kernels import contacts
 from bitterwarp.kernels.rng import world_rng
 from bitterwarp.tasks import rewards
-from bitterwarp.tasks.dmc import DMCTask, JointTable, contacts_per_world, randomize_joints
+from bitterwarp.tasks.dmc import DMCTask, JointTable, contacts_per_world, launch_initial, randomize_joints
 
 _STAND_HEIGHT = 1.4
 _SPEEDS = {"stand": 0.0, "walk": 1.0, "run": 10.0}
@@ -147,10 +147,10 @@ def _propose(
   jnt_range: wp.array2d[float],
   jnt_qposadr: wp.array[int],
   qpos0: wp.array[float],
+  attempt: int,
   # Data in:
   seed_in: wp.array[int],
   offset: int,
-  attempt: int,
   pending_in: wp.array[bool],
   episode_in: wp.array[int],
   key_in: wp.array[int],
@@ -295,25 +295,8 @@ class Humanoid(DMCTask):
           "rejection-sampling passes (dm_control accepts ~75% of draws): the model or sampler changed"
         )
       proposals += npending
-      wp.launch(
-        _propose,
-        dim=world.nworld,
-        inputs=[
-          t.jnt_type,
-          t.jnt_limited,
-          t.jnt_range,
-          t.jnt_qposadr,
-          t.qpos0,
-          world.rng_seed,
-          offset,
-          passes,
-          k.pending,
-          world.episode,
-          world.rng_key,
-        ],
-        outputs=[s.qpos],
-        device=world.device,
-      )
+      model = [t.jnt_type, t.jnt_limited, t.jnt_range, t.jnt_qposadr, t.qpos0, passes]
+      launch_initial(world, _propose, model, k.pending, offset, outputs=[s.qpos])
       mjw.kinematics(m, s)
       mjw.collision(m, s)
       contacts_per_world(s, k.ncon)

@@ -57,7 +57,7 @@ import warp as wp
 from bitterwarp.kernels import contacts
 from bitterwarp.kernels.rng import world_rng
 from bitterwarp.tasks import rewards
-from bitterwarp.tasks.dmc import JNT_HINGE, DMCTask, contacts_per_world
+from bitterwarp.tasks.dmc import JNT_HINGE, DMCTask, contacts_per_world, launch_initial, reset_to_qpos0
 
 _LINEAR_0 = rewards.tol_args("linear", 0.0)
 _LINEAR_HALF = rewards.tol_args("linear", 0.5)
@@ -183,12 +183,7 @@ def _draw_orientation(
   level_out[worldid] = 0
   if not slots_in[worldid]:
     return
-  for i in range(pool_qpos_out.shape[1]):
-    pool_qpos_out[worldid, i] = qpos0[i]
-  for i in range(pool_qvel_out.shape[1]):
-    pool_qvel_out[worldid, i] = 0.0
-  for i in range(pool_act_out.shape[1]):
-    pool_act_out[worldid, i] = 0.0
+  reset_to_qpos0(qpos0, worldid, pool_qpos_out, pool_qvel_out, pool_act_out)
   state = world_rng(seed_in[worldid], key_in[worldid], episode_in[worldid] + offset, 0)
   q = wp.normalize(wp.vec4(wp.randn(state), wp.randn(state), wp.randn(state), wp.randn(state)))
   pool_qpos_out[worldid, 0] = 0.0
@@ -376,13 +371,8 @@ class Quadruped(DMCTask):
     s, m = k.scratch, world.m
     if not slots.numpy().any():
       return
-    wp.launch(
-      _draw_orientation,
-      dim=world.nworld,
-      inputs=[k.qpos0, world.rng_seed, offset, slots, world.episode, world.rng_key],
-      outputs=[world.pool_qpos, world.pool_qvel, world.pool_act, k.pending, k.level],
-      device=world.device,
-    )
+    pool = [world.pool_qpos, world.pool_qvel, world.pool_act]
+    launch_initial(world, _draw_orientation, [k.qpos0], slots, offset, outputs=[*pool, k.pending, k.level])
     passes = overflow_passes = 0
     while True:
       wp.launch(
