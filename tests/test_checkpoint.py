@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from bitterwarp.trainer import checkpoint as ck
+from bitterwarp.trainer import files
 
 
 def _state(seed=0):
@@ -63,6 +64,20 @@ def test_round_trip_bit_exact(tmp_path):
   loaded = ck.load_checkpoint(path)
   _assert_identical(state, loaded)
   assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_atomic_write_replaces_whole_or_not_at_all(tmp_path):
+  # The one atomic write of checkpoints and sweep files: an error inside the block keeps the old
+  # file and leaves no temporary file; a clean block replaces it.
+  path = tmp_path / "r.json"
+  files.write_atomic(path, b"old")
+  with pytest.raises(RuntimeError, match="mid-write"):
+    with files.atomic_write(path) as f:
+      f.write(b"new, partial")
+      raise RuntimeError("mid-write")
+  assert path.read_bytes() == b"old" and not list(tmp_path.glob(".*.tmp"))
+  files.write_atomic(path, b"new")
+  assert path.read_bytes() == b"new" and not list(tmp_path.glob(".*.tmp"))
 
 
 def test_unsupported_objects_rejected_before_writing(tmp_path):

@@ -7,10 +7,11 @@ File format: a 48-byte header, then the `torch.save` payload.
 A file whose size, magic or digest does not match raises `CorruptCheckpointError` and is never
 unpickled.
 
-Writes are atomic: the payload streams (hashed on the way) into a temporary file in the target's
-directory; the header is written last, then flush, fsync, `os.replace` onto the final name, and an
-fsync of the directory. A writer killed at any point leaves at most a stray temporary file
-(`.<name>.<pid>.tmp`, swept by `CheckpointManager`), never a partial file under a final name.
+Writes are atomic (`trainer.files.atomic_write`): the payload streams (hashed on the way) into a
+temporary file in the target's directory; the header is written last, then flush, fsync,
+`os.replace` onto the final name, and an fsync of the directory. A writer killed at any point
+leaves at most a stray temporary file (`.<name>.<pid>.tmp`, swept by `CheckpointManager`), never a
+partial file under a final name.
 
 Loading uses `torch.load(weights_only=True)`: NumPy arrays and scalars are stored as tagged
 tensors and restored bit-exactly, and `save_checkpoint` rejects any other object type up front,
@@ -30,6 +31,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from bitterwarp.trainer import files
 
 log = logging.getLogger(__name__)
 
@@ -158,19 +161,6 @@ class _OffsetReader(io.RawIOBase):
     return self.f.readinto(view)
 
 
-def _fsync_dir(directory: Path) -> None:
-  try:
-    fd = os.open(directory, os.O_RDONLY)
-  except OSError:
-    return  # platforms without directory handles
-  try:
-    os.fsync(fd)
-  except OSError:
-    pass
-  finally:
-    os.close(fd)
-
-
 def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
   """Writes `state` to `path` atomically, with a SHA-256 of the payload in the header.
 
@@ -186,21 +176,12 @@ def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
   """
   path = Path(path)
   payload = _encode(state, "state")
-  tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-  try:
-    with open(tmp, "wb") as f:
-      f.write(b"\0" * _HEADER.size)  # the header goes last: a partial file never carries it
-      writer = _HashingWriter(f)
-      torch.save(payload, writer)
-      f.seek(0)
-      f.write(_HEADER.pack(MAGIC, writer.n, writer.sha.digest()))
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    tmp.unlink(missing_ok=True)
-    raise
-  _fsync_dir(path.parent)
+  with files.atomic_write(path) as f:
+    f.write(b"\0" * _HEADER.size)  # the header goes last: a partial file never carries it
+    writer = _HashingWriter(f)
+    torch.save(payload, writer)
+    f.seek(0)
+    f.write(_HEADER.pack(MAGIC, writer.n, writer.sha.digest()))
   return path
 
 

@@ -76,6 +76,7 @@ import tyro
 
 from bitterwarp import tasks
 from bitterwarp.trainer import config, results_schema
+from bitterwarp.trainer.files import write_atomic as _write_atomic
 from bitterwarp.trainer.loop import _RESUME_FREE, TrainConfig
 from bitterwarp.trainer.replay import bytes_per_transition, free_device_bytes
 
@@ -746,26 +747,6 @@ def _check_result(out: Path, p) -> str:
 
 def _sha256(data: bytes) -> str:
   return hashlib.sha256(data).hexdigest()
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-  """Writes bytes to path via a temporary file, fsync and rename (a reader sees old or new, whole)."""
-  tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-  try:
-    with open(tmp, "wb") as f:
-      f.write(data)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    tmp.unlink(missing_ok=True)
-    raise
-  with contextlib.suppress(OSError):
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-      os.fsync(fd)
-    finally:
-      os.close(fd)
 
 
 def _append_line(path: Path, obj: dict) -> None:
