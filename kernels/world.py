@@ -82,6 +82,8 @@ class Task(Protocol):
 
   def sample_initial(self, world: World, slots: wp.array, offset: int) -> None: ...
 
+  def on_reset(self, world: World, mask: wp.array) -> None: ...
+
   def state_arrays(self, world: World) -> dict[str, wp.array]: ...
 
 
@@ -564,9 +566,7 @@ class World:
     )
     for src, dst in self._reset_pairs:
       wp.launch(_copy_rows_masked, dim=dst.shape, inputs=[mask, src], outputs=[dst])
-    hook = getattr(self.task, "on_reset", None)
-    if hook is not None:
-      hook(self, mask)
+    self.task.on_reset(self, mask)
 
   def _collect_reset_pairs(self) -> list[tuple[wp.array, wp.array]]:
     """(pool, world) array pairs a reset copies beside the state: mocap, then the task's.

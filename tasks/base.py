@@ -112,6 +112,12 @@ class Task:
     """
     raise NotImplementedError
 
+  def on_reset(self, world, mask: wp.array) -> None:
+    """Called inside the captured step once the masked worlds (mask[w]) started a new episode
+    from their pool slots, for task buffers a reset must set beyond what the world copies from
+    the pool. Warp launches only (they are captured with the step); the default does nothing.
+    """
+
   def state_arrays(self, world) -> dict[str, wp.array]:
     """The task's own per-world buffers that the next observation depends on."""
     return {}

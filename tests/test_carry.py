@@ -1,4 +1,4 @@
-"""tools/carry.py: a run folder packed, sent in call-sized pieces, gathered, split and unpacked.
+"""tools/dev/carry.py: a run folder packed, sent in call-sized pieces, gathered, split and unpacked.
 
 The resume of a real sweep from a carried folder is in tests/test_sweep.py
 (`test_sweep_carried_between_machines_resumes_to_the_reference_results`).
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from bitterwarp.tools import carry
+from bitterwarp.tools.dev import carry
 from bitterwarp.trainer import checkpoint
 
 

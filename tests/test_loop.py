@@ -20,7 +20,7 @@ import torch
 
 from bitterwarp.tools import train as train_cli
 from bitterwarp.trainer import config
-from bitterwarp.trainer import logging as runlog
+from bitterwarp.trainer import run_log as runlog
 from bitterwarp.trainer.loop import TrainConfig, Trainer, _export
 from trees import assert_tree_equal
 

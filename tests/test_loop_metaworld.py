@@ -1,7 +1,7 @@
 """MetaWorld in the trainer: the evaluation's success rate against metaworld, and the loop's rows.
 
 The success rate is the standard MetaWorld score: the fraction of evaluation episodes whose
-`info["success"]` was 1 after any step (trainer/metrics.py). The evaluator is checked against
+`info["success"]` was 1 after any step (trainer/evaluator.py). The evaluator is checked against
 metaworld's own reach-v3 on the same layouts with a scripted and an idle policy; the loop is run
 for a few hundred steps of mw-reach and must log `success` (in [0, 1]) and `suite` next to return.
 """
@@ -16,8 +16,8 @@ import torch
 from bitterwarp import tasks
 from bitterwarp.kernels.world import World
 from bitterwarp.tasks import metaworld_ref
-from bitterwarp.trainer import logging as runlog
-from bitterwarp.trainer import metrics
+from bitterwarp.trainer import evaluator
+from bitterwarp.trainer import run_log as runlog
 from bitterwarp.trainer.loop import TrainConfig, Trainer
 
 torch.set_num_threads(1)
@@ -63,7 +63,7 @@ def test_evaluator_success_rate_is_metaworlds():
   task = tasks.make("mw-reach")
   # Episodes cut at 120 steps (the CPU steps few worlds slowly; the scripted reach takes 30-100).
   n, seed, steps = 3, 7, 120
-  ev = metrics.Evaluator(task, [0, 1], n, 0, 0, "cpu", steps, 0.99)
+  ev = evaluator.Evaluator(task, [0, 1], n, 0, 0, "cpu", steps, 0.99)
   assert ev.suite == "metaworld"
   population = types.SimpleNamespace(learners=[_Scripted(), _Idle()], states=[None, None])
   out = ev.run(population, [slice(0, 1), slice(1, 2)], 0, torch.ones(2, dtype=torch.bool), seed=seed)
@@ -81,7 +81,7 @@ def test_evaluator_success_rate_is_metaworlds():
 
 
 def test_evaluator_success_is_nan_off_metaworld():
-  ev = metrics.Evaluator(tasks.make("cartpole-swingup"), [0], 2, 0, 0, "cpu", 5, 0.99)
+  ev = evaluator.Evaluator(tasks.make("cartpole-swingup"), [0], 2, 0, 0, "cpu", 5, 0.99)
   assert ev.suite == "dmc"
   out = ev.run(types.SimpleNamespace(learners=[_Idle(1)], states=[None]), [slice(0, 1)], 0,
                torch.ones(1, dtype=torch.bool), seed=0)  # fmt: skip

@@ -43,7 +43,7 @@ def test_config_names():
   for n in names:
     c = config.parse(n)
     assert c.name == n
-  assert config.parse("cdq+ln+res").critic.beta == 1.0
+  assert config.parse("cdq+ln+res").critic.beta == config.CDQ_BETA == 1.0
   assert config.parse("cdq+ln+res").network.kind == "ln"
   assert config.all_config_names() == names  # stable order
 
@@ -201,7 +201,8 @@ def test_crelu_doubles_activations():
 
 def test_cdq_target_is_min_and_std_is_population():
   q = torch.randn(5, 2, 100)
-  torch.testing.assert_close(targets.penalized(q, torch.ones(5)), q.min(dim=1).values)
+  cdq = torch.full((5,), config.CDQ_BETA)
+  torch.testing.assert_close(targets.penalized(q, cdq), q.min(dim=1).values)
   torch.testing.assert_close(targets.penalized(q, torch.zeros(5)), q.mean(dim=1))
   _, std = targets.ensemble_stats(q)
   torch.testing.assert_close(std, (q[:, 0] - q[:, 1]).abs() / 2)

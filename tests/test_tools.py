@@ -180,13 +180,13 @@ def test_bench_learner_rows(tmp_path):
 
 @pytest.mark.parametrize("template", ["grid", "curves_dmc", "curves_mw", "curves_dog"])
 def test_gpu_job_fills_study_templates_into_valid_specs(template, tmp_path):
-  """`tools/gpu_job.sh study`'s placeholder substitution (its own sed line, run here) turns each
+  """`tools/dev/gpu_job.sh study`'s placeholder substitution (its own sed line, run here) turns each
   docs/study template into a spec the sweep accepts, with 20 evaluation points and the header
   comment left as written."""
   from bitterwarp.trainer import sweep
 
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  job = open(os.path.join(root, "tools", "gpu_job.sh")).read()
+  job = open(os.path.join(root, "tools", "dev", "gpu_job.sh")).read()
   line = next(ln for ln in job.splitlines() if ln.strip().startswith('sed -e "/^#/!s/@STEPS@/'))
   src = os.path.join(root, "docs", "study", f"{template}.toml.in")
   script = f'steps=6000; rnd=1200; TASKS=\'"hopper-hop", "mw-reach"\'\n{line.rstrip(chr(92)).strip()} "{src}"'

@@ -16,7 +16,7 @@ compiled for `sm_<arch>` at its default block size and at each recorded one. Ker
 GPU path creates (a few of mujoco_warp's launch-shape branches) still compile on the GPU.
 
 The new cache entries are packed as `warpcache-new.tar.xz.NN` pieces of 15 MB in `--out`, the
-form `tools/gpu_job.sh` restores before its first run on a machine.
+form `tools/dev/gpu_job.sh` restores before its first run on a machine.
 """
 
 from __future__ import annotations

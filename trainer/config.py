@@ -34,6 +34,12 @@ CRITIC_CHOICES = ("none", "cdq", "top", "gpl")
 NETWORK_CHOICES = ("none", "ln", "sn", "wd")
 PLASTICITY_CHOICES = ("none", "res", "crelu", "sam", "redo")
 
+# Clipped double Q-learning (CDQ; Fujimoto et al. 2018) as a critic-target rule: the target is
+# mean - beta * std over the critic pair with the population std |q1 - q2| / 2, so beta = 1 gives
+# mean - |q1 - q2| / 2 = min(q1, q2), the CDQ target (`trainer.targets.penalized`). With the
+# unbiased std (torch.std's default, |q1 - q2| / sqrt(2)) beta = 1 would penalize more than CDQ.
+CDQ_BETA = 1.0
+
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
@@ -131,7 +137,7 @@ class CriticTargetConfig:
   """The critic-target rule: target = ensemble mean - beta * population std of the two critics.
 
   Attributes:
-    kind: "none" (beta = 0), "cdq" (beta = 1: equals min(Q1, Q2); Fujimoto et al. 2018),
+    kind: "none" (beta = 0), "cdq" (beta = `CDQ_BETA` = 1: equals min(Q1, Q2); Fujimoto et al. 2018),
       "top" (bandit over beta), "gpl" (beta learned online).
     beta: the fixed beta of "none" and "cdq" (unused by "top" and "gpl").
     top: TOP's bandit settings.
@@ -302,7 +308,7 @@ def parse(name: str, sac: SACConfig | None = None) -> AgentConfig:
   ):
     if part not in choices:
       raise _invalid(name, f"unknown {group} part {part!r}")
-  beta = {"none": 0.0, "cdq": 1.0}.get(c, 0.0)
+  beta = {"none": 0.0, "cdq": CDQ_BETA}.get(c, 0.0)
   return AgentConfig(
     name=f"{c}+{n}+{p}",
     sac=sac or SACConfig(),

@@ -24,7 +24,7 @@ draws exactly what a World of its own would): one world step per iteration serve
 Otherwise they are a `World` of their own. Its rate: one validation step every
 `val_every` iterations, i.e. 1 / (val_every * E) validation transitions per training env step (1
 with the defaults, the training buffer's own rate). Evaluation and overestimation rollouts run on
-worlds of their own (`metrics.Evaluator`), reset at every evaluation point.
+worlds of their own (`evaluator.Evaluator`), reset at every evaluation point.
 
 One iteration steps all P E training worlds once (E env steps per agent):
   1. act: uniform random actions (`World.random_actions`) while the agent's env steps so far are
@@ -78,8 +78,8 @@ import warp as wp
 
 from bitterwarp import tasks
 from bitterwarp.kernels.world import World
-from bitterwarp.trainer import checkpoint, config, graphs, metrics
-from bitterwarp.trainer import logging as runlog
+from bitterwarp.trainer import checkpoint, config, evaluator, graphs
+from bitterwarp.trainer import run_log as runlog
 from bitterwarp.trainer.replay import Replay
 from bitterwarp.trainer.sac import Population
 
@@ -455,7 +455,7 @@ class Trainer:
     self.val_replay = Replay(
       P, 1, val_cap, self.obs_dim, self.act_dim, seeds + _VAL_SEED_OFFSET, device=self.device
     )
-    self.evaluator = metrics.Evaluator(
+    self.evaluator = evaluator.Evaluator(
       self.task,
       agent_seeds,
       cfg.eval_episodes,
@@ -743,12 +743,12 @@ class Trainer:
     ev = yield from self.evaluator.run_steps(
       pop, self.groups, self.eval_index, live, seed=cfg.env_seed + 2 + self.eval_index, streams=self._streams
     )
-    counter = metrics.METRIC_COUNTER + self.eval_index
+    counter = evaluator.METRIC_COUNTER + self.eval_index
     train = self.replay.sample(cfg.metric_batch, counter=counter)
     val = self.val_replay.sample(cfg.metric_batch, counter=counter)
     lm = {}
     for ln, st, sl in zip(pop.learners, pop.states, self.groups, strict=True):
-      m = metrics.learner_metrics(
+      m = evaluator.learner_metrics(
         ln, st, {k: train[k][sl] for k in _BATCH_KEYS}, {k: val[k][sl] for k in _BATCH_KEYS}, counter
       )
       for k, v in m.items():

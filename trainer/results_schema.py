@@ -35,12 +35,12 @@ COLUMNS: dict[str, tuple[pa.DataType, str]] = {
     pa.float64(),
     "MetaWorld: fraction of evaluation episodes that reached success (0..1). NaN on DMC.",
   ),
-  # The metric definitions are trainer/metrics.py's (its module docstring); in short:
+  # The metric definitions are trainer/evaluator.py's (its module docstring); in short:
   "overestimation": (
     pa.float64(),
     "Mean over K evaluation states s_k (actions a_k ~ pi) of Q(s_k, a_k) - the Monte-Carlo soft return "
     "(entropy term included, as the critic's target) from rollouts after (s_k, a_k); Q is the mean of the "
-    "two online critics. trainer/metrics.py's `overestimation`. NaN if the run measured none "
+    "two online critics. trainer/evaluator.py's `overestimation`. NaN if the run measured none "
     "(overest_states = 0).",
   ),
   "overestimation_plain": (
@@ -55,12 +55,12 @@ COLUMNS: dict[str, tuple[pa.DataType, str]] = {
   "dormant_ratio": (
     pa.float64(),
     "Fraction of tau-dormant hidden units of both online critics (Sokar et al. 2023), in 0..1; "
-    "trainer/metrics.py's `dormant_critic`.",
+    "trainer/evaluator.py's `dormant_critic`.",
   ),
   "srank": (
     pa.float64(),
     "srank_delta (delta = 0.01, Kumar et al. 2021) of the last hidden layer's features of each critic, "
-    "averaged over the pair; trainer/metrics.py's `srank_critic`.",
+    "averaged over the pair; trainer/evaluator.py's `srank_critic`.",
   ),
   "critic_param_norm": (
     pa.float64(),

@@ -1,8 +1,8 @@
 """Critic-target rules: target = ensemble mean - beta * population std of the critic pair.
 
 With two critics the population std is |q1 - q2| / 2 (torch.std's default, the unbiased estimate,
-would be |q1 - q2| / sqrt(2)), so beta = 1 gives mean - |q1 - q2| / 2 = min(q1, q2): CDQ. The
-actor's objective uses the same rule and the same beta.
+would be |q1 - q2| / sqrt(2)), so beta = 1 gives mean - |q1 - q2| / 2 = min(q1, q2): CDQ
+(`config.CDQ_BETA`). The actor's objective uses the same rule and the same beta.
 
 Each rule is one component with three hooks, all tensor-only (no host syncs) and per agent:
   beta(state) -> [P]                  used by the critic target and the actor objective;
@@ -76,7 +76,7 @@ _PER_AGENT = ("obs", "action", "reward", "next_obs", "next_action", "next_logp",
 
 
 class FixedBeta:
-  """none (beta = 0) and cdq (beta = 1)."""
+  """none (beta = 0) and cdq (beta = `config.CDQ_BETA` = 1, which makes the target min(q1, q2))."""
 
   def __init__(self, beta: float):
     self.value = beta

@@ -64,7 +64,7 @@ curves)
   # as one background sweep (gpu_job.sh study_bg): the first call starts it, every call (each
   # right after the last) brings back the rows so far; it dies with the machine.
   NAME=dmc GRID=docs/study/curves_dmc.toml.in STEPS=200000 TASKS='"hopper-hop", "acrobot-swingup"' \
-    CORUN=2 DEADLINE=${DEADLINE:-565} KILL_MARGIN=15 bash tools/gpu_job.sh study_bg
+    CORUN=2 DEADLINE=${DEADLINE:-565} KILL_MARGIN=15 bash tools/dev/gpu_job.sh study_bg
   ;;
 *)
   echo "usage: bash tools/dev/gpu_loop.sh setup|small|large|baseline|curves" >&2

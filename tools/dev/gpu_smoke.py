@@ -1,6 +1,6 @@
 """GPU smoke check: the captured step equals the uncaptured one, and resets happen in the graph.
 
-    python tools/gpu_smoke.py    # on a CUDA machine
+    python tools/dev/gpu_smoke.py    # on a CUDA machine
 """
 
 import time

@@ -1,6 +1,6 @@
 """Compiles (or loads from Warp's kernel cache) every kernel a task's training run uses.
 
-    python -m tools.gpu_warm --tasks mw-reach mw-push --device cuda:0
+    python -m tools.dev.gpu_warm --tasks mw-reach mw-push --device cuda:0
 
 A `World` with capture runs its whole step once before capturing it, and `sync` refills the
 initial-state pool, so building one, stepping it and syncing it touches every kernel the trainer's

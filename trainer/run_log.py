@@ -1,10 +1,10 @@
 """Run outputs: a Parquet file of every evaluation point, TensorBoard scalars.
 
-`metrics.parquet` holds one row per (agent, evaluation point), rewritten whole (temp file + rename)
-at every evaluation point, so a reader never sees a partial file and a resumed run, which restores
-the rows from its checkpoint, rewrites exactly what the straight run would have. TensorBoard
-event files go to `tb/`; a resumed run opens its writer with `purge_step` at the resumed step, so
-TensorBoard drops the events a killed run wrote after its last checkpoint.
+`metrics.parquet` holds one row per (agent, evaluation point), rewritten whole and atomically
+(`files.atomic_write`) at every evaluation point, so a reader never sees a partial file and a
+resumed run, which restores the rows from its checkpoint, rewrites exactly what the straight run
+would have. TensorBoard event files go to `tb/`; a resumed run opens its writer with `purge_step`
+at the resumed step, so TensorBoard drops the events a killed run wrote after its last checkpoint.
 """
 
 from __future__ import annotations
@@ -15,19 +15,16 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from bitterwarp.trainer import files
+
 PARQUET_NAME = "metrics.parquet"
 
 
 def write_parquet(path: str | os.PathLike, rows: list[dict]) -> None:
   """Writes rows (dicts with the same keys) atomically as one Parquet table."""
-  path = Path(path)
-  tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-  try:
-    pq.write_table(pa.Table.from_pylist(rows), tmp)
-    os.replace(tmp, path)
-  except BaseException:
-    tmp.unlink(missing_ok=True)
-    raise
+  table = pa.Table.from_pylist(rows)
+  with files.atomic_write(path) as f:
+    pq.write_table(table, f)
 
 
 def read_parquet(path: str | os.PathLike) -> list[dict]:

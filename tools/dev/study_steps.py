@@ -1,6 +1,6 @@
 """Env steps per agent for a time-boxed GPU study call, from a training probe's output line.
 
-    python tools/study_steps.py PROBE_FILE SECONDS N_POPULATIONS
+    python tools/dev/study_steps.py PROBE_FILE SECONDS N_POPULATIONS
 
 SECONDS is the study's whole device time, over all the calls it will take.
 
