@@ -16,7 +16,8 @@ Source: metaworld/envs/sawyer_hand_insert_v3.py (metaworld 3.1.1), reward_functi
   long_tail); object_grasped = `_gripper_caging_reward(action, obj, object_reach_radius=0.01,
   obj_radius=0.015, pad_success_thresh=0.05, xz_thresh=0.005, high_density=True)`;
   reward = hamacher_product(object_grasped, in_place); if |tcp - obj| < 0.02 and the gripper
-  opening > 0: reward += 1 + 7 in_place; reward = 10 once |obj - goal| < 0.05.
+  opening > 0: reward += 1 + 7 in_place; reward = 10 once |obj - goal| < 0.05. The kernel is
+  push's but for that combination (`metaworld.object_to_goal_reward`).
 - success: |obj - goal| <= 0.05.
 
 Contacts: the block, the gripper's claws and pads and the table's collision boxes are all boxes.

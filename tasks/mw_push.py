@@ -13,7 +13,8 @@ Source: metaworld/envs/sawyer_push_v3.py (metaworld 3.1.1), reward_function_vers
   long_tail); object_grasped = `_gripper_caging_reward(action, obj, object_reach_radius=0.01,
   obj_radius=0.015, pad_success_thresh=0.05, xz_thresh=0.005, high_density=True)`;
   reward = 2 object_grasped; if |tcp - obj| < 0.02 and the gripper opening > 0:
-  reward += 1 + reward + 5 in_place; reward = 10 once |obj - goal| < 0.05.
+  reward += 1 + reward + 5 in_place; reward = 10 once |obj - goal| < 0.05. The kernel is shared
+  with hand-insert, which combines the terms otherwise (`metaworld.object_to_goal_reward`).
 - success: |obj - goal| <= 0.05.
 
 Oddities kept as metaworld has them:

@@ -98,6 +98,7 @@ class Case:
 
 
 CASES = (
+  Case("mw-hand-insert", "hand-insert-v3"),  # the scripted policy closes the gripper on the block
   # The reach policy never needs to touch anything: no robot-contact floor.
   Case("mw-reach", "reach-v3", robot_contact=None),
   Case("mw-push", "push-v3"),  # the scripted policy closes the gripper on the puck
@@ -130,7 +131,6 @@ CASES = (
     paired_rollouts=True,
   ),
   Case("mw-sweep", "sweep-v3"),
-  Case("mw-hand-insert", "hand-insert-v3"),  # the scripted policy closes the gripper on the block
 )
 _BY_NAME = {c.name: c for c in CASES}
 
@@ -142,7 +142,9 @@ def test_cases_cover_every_metaworld_task():
 @pytest.fixture(scope="module", params=[c.name for c in CASES])
 def case(request) -> Case:
   # Module scope with params: pytest runs each task's tests together and builds its task, env and
-  # states once (a test of one task's machinery selects it with `indirect=True`).
+  # states once. A test of one task's machinery selects its task with `_only` (`indirect=True`),
+  # which pytest groups with the first case's tests: hence hand-insert first (its test reuses the
+  # 150 states) and its test before the others of that kind, which build only a task and an env.
   return _BY_NAME[request.param]
 
 
@@ -211,66 +213,6 @@ def test_rollouts(request, case, task, env):
   pol = metaworld_ref.policy(case.env)
   report = mw_parity.check_rollouts(task, env, pol, episodes=20, paired=case.paired_rollouts)
   parity.write_report(case.name, {"rollouts": report})
-
-
-# -- reach: the mocap weld and the auto-reset (the machinery every task shares) ----------------
-
-
-@_only("mw-reach")
-def test_eq_data_shim(task, env):
-  """The shim lets metaworld's constructor run on mujoco >= 3.17 and sets metaworld's weld."""
-  import inspect
-  import re
-  import types
-
-  import mujoco
-  from metaworld import sawyer_xyz_env
-
-  original = sawyer_xyz_env.SawyerMocapBase.reset_mocap_welds.original
-  fresh = mujoco.MjModel.from_xml_path(f"{mw.assets_dir()}/{task.XML}")
-  if fresh.eq_data.shape[1] != len(mw.WELD_DATA):
-    with pytest.raises(ValueError):  # what metaworld's constructor hits without the shim
-      original(types.SimpleNamespace(model=fresh))
-  # The row metaworld writes, read from its own source, is the shim's first 11 columns.
-  row = re.search(r"np\.array\(\s*\[([^\]]*)\]", inspect.getsource(original)).group(1)
-  np.testing.assert_array_equal(mw.WELD_DATA, [float(x) for x in row.split(",")])
-  weld = env.model.eq_type == mujoco.mjtEq.mjEQ_WELD
-  assert weld.sum() == 1
-  np.testing.assert_array_equal(env.model.eq_data[weld, : len(mw.WELD_DATA)], [mw.WELD_DATA])
-  assert (env.model.eq_data[weld, len(mw.WELD_DATA) :] == 0).all()
-  np.testing.assert_array_equal(task.mj_model().eq_data, env.model.eq_data)
-  # The weld holds the hand on the mocap: after `_reset_hand`, within 1 cm and 5 degrees of it.
-  env.reset()
-  hand, mocap_quat = env.data.body("hand"), env.data.mocap_quat[0] / np.linalg.norm(env.data.mocap_quat[0])
-  assert np.linalg.norm(hand.xpos - env.data.mocap_pos[0]) < 1e-2
-  assert abs(np.dot(hand.xquat, mocap_quat)) > np.cos(np.radians(5.0) / 2)
-
-
-@_only("mw-reach")
-def test_auto_reset_restores_mocap_and_task_buffers(task):
-  """A masked reset copies mocap, warm start and the episode buffers from the pool."""
-  from bitterwarp.kernels.world import World
-
-  world = World(task, 3, device="cpu", seed=4, episode_len=3)
-  pool, live = task.buffers(world.pool), task.buffers(world)
-  for t in range(3):
-    if t == 2:
-      expect = {
-        "obs": world.pool.obs.numpy().copy(),
-        "goal": pool.goal.numpy().copy(),
-        "mocap": world.pool.d.mocap_pos.numpy().copy(),
-        "warm": world.pool.d.qacc_warmstart.numpy().copy(),
-      }
-      assert np.abs(world.d.mocap_pos.numpy() - expect["mocap"]).max() > 1e-3  # the hand moved
-    world.random_actions()
-    world.step()
-  assert world.torch.done.all() and (world.torch.episode == 1).all()
-  np.testing.assert_array_equal(world.torch.obs.numpy(), expect["obs"])
-  np.testing.assert_array_equal(live.goal.numpy(), expect["goal"])
-  np.testing.assert_array_equal(world.d.mocap_pos.numpy(), expect["mocap"])
-  np.testing.assert_array_equal(world.d.qacc_warmstart.numpy(), expect["warm"])
-  np.testing.assert_array_equal(live.prev_frame.numpy(), expect["obs"][:, :18])
-  assert world.torch.success.shape == (3,)
 
 
 # -- hand-insert: the box-box collider -----------------------------------------------------------
@@ -409,3 +351,63 @@ def test_mug_against_the_machine(case, task):
   for i, pairs in enumerate(ref_pairs):
     mine = sorted((int(a), int(b)) for a, b in geom[wid == i] if {int(a), int(b)} & machine_geoms)
     assert pairs and mine == pairs, (i, mine, pairs)
+
+
+# -- reach: the mocap weld and the auto-reset (the machinery every task shares) ----------------
+
+
+@_only("mw-reach")
+def test_eq_data_shim(task, env):
+  """The shim lets metaworld's constructor run on mujoco >= 3.17 and sets metaworld's weld."""
+  import inspect
+  import re
+  import types
+
+  import mujoco
+  from metaworld import sawyer_xyz_env
+
+  original = sawyer_xyz_env.SawyerMocapBase.reset_mocap_welds.original
+  fresh = mujoco.MjModel.from_xml_path(f"{mw.assets_dir()}/{task.XML}")
+  if fresh.eq_data.shape[1] != len(mw.WELD_DATA):
+    with pytest.raises(ValueError):  # what metaworld's constructor hits without the shim
+      original(types.SimpleNamespace(model=fresh))
+  # The row metaworld writes, read from its own source, is the shim's first 11 columns.
+  row = re.search(r"np\.array\(\s*\[([^\]]*)\]", inspect.getsource(original)).group(1)
+  np.testing.assert_array_equal(mw.WELD_DATA, [float(x) for x in row.split(",")])
+  weld = env.model.eq_type == mujoco.mjtEq.mjEQ_WELD
+  assert weld.sum() == 1
+  np.testing.assert_array_equal(env.model.eq_data[weld, : len(mw.WELD_DATA)], [mw.WELD_DATA])
+  assert (env.model.eq_data[weld, len(mw.WELD_DATA) :] == 0).all()
+  np.testing.assert_array_equal(task.mj_model().eq_data, env.model.eq_data)
+  # The weld holds the hand on the mocap: after `_reset_hand`, within 1 cm and 5 degrees of it.
+  env.reset()
+  hand, mocap_quat = env.data.body("hand"), env.data.mocap_quat[0] / np.linalg.norm(env.data.mocap_quat[0])
+  assert np.linalg.norm(hand.xpos - env.data.mocap_pos[0]) < 1e-2
+  assert abs(np.dot(hand.xquat, mocap_quat)) > np.cos(np.radians(5.0) / 2)
+
+
+@_only("mw-reach")
+def test_auto_reset_restores_mocap_and_task_buffers(task):
+  """A masked reset copies mocap, warm start and the episode buffers from the pool."""
+  from bitterwarp.kernels.world import World
+
+  world = World(task, 3, device="cpu", seed=4, episode_len=3)
+  pool, live = task.buffers(world.pool), task.buffers(world)
+  for t in range(3):
+    if t == 2:
+      expect = {
+        "obs": world.pool.obs.numpy().copy(),
+        "goal": pool.goal.numpy().copy(),
+        "mocap": world.pool.d.mocap_pos.numpy().copy(),
+        "warm": world.pool.d.qacc_warmstart.numpy().copy(),
+      }
+      assert np.abs(world.d.mocap_pos.numpy() - expect["mocap"]).max() > 1e-3  # the hand moved
+    world.random_actions()
+    world.step()
+  assert world.torch.done.all() and (world.torch.episode == 1).all()
+  np.testing.assert_array_equal(world.torch.obs.numpy(), expect["obs"])
+  np.testing.assert_array_equal(live.goal.numpy(), expect["goal"])
+  np.testing.assert_array_equal(world.d.mocap_pos.numpy(), expect["mocap"])
+  np.testing.assert_array_equal(world.d.qacc_warmstart.numpy(), expect["warm"])
+  np.testing.assert_array_equal(live.prev_frame.numpy(), expect["obs"][:, :18])
+  assert world.torch.success.shape == (3,)
