@@ -103,6 +103,8 @@ class Task(Protocol):
 
   def sample_initial(self, world: World, slots: wp.array, offset: int) -> None: ...
 
+  def on_reset(self, world: World, mask: wp.array) -> None: ...
+
   def state_arrays(self, world: World) -> dict[str, wp.array]: ...
 
 
@@ -803,9 +805,7 @@ class World:
       if self.split_step and dst.ptr in self._world_copy.dst_ptrs:
         continue  # a Data array: `_copy_pool_worlds` moved it
       wp.launch(_copy_rows_masked, dim=dst.shape, inputs=[mask, src], outputs=[dst])
-    hook = getattr(self.task, "on_reset", None)
-    if hook is not None:
-      hook(self, mask)
+    self.task.on_reset(self, mask)
 
   def _copy_pool_worlds(self, mask: wp.array) -> None:
     """The masked worlds become their pool worlds, through the pool's `forward` (split step).

@@ -70,6 +70,10 @@ class Task:
   """
 
   spec: TaskSpec
+  # The suite the task belongs to ("dmc", "metaworld"): the results table's `suite` column, by
+  # which the report normalizes scores. A class constant, so the registry reads it without building
+  # the task (`tasks.suite`); `DMCTask` and `MetaWorldTask` set it.
+  SUITE: str
 
   def mj_model(self) -> mujoco.MjModel:
     raise NotImplementedError
@@ -107,6 +111,12 @@ class Task:
     ...)`.
     """
     raise NotImplementedError
+
+  def on_reset(self, world, mask: wp.array) -> None:
+    """Called inside the captured step once the masked worlds (mask[w]) started a new episode
+    from their pool slots, for task buffers a reset must set beyond what the world copies from
+    the pool. Warp launches only (they are captured with the step); the default does nothing.
+    """
 
   def state_arrays(self, world) -> dict[str, wp.array]:
     """The task's own per-world buffers that the next observation depends on."""

@@ -7,7 +7,7 @@
 Loads the run's newest valid checkpoint (`RUN_DIR/checkpoints`), rebuilds its `Trainer` from the
 configuration saved there and restores it, then runs `--episodes` evaluation episodes of every
 agent's deterministic policy (tanh of the actor's mean), as the run's own evaluation points do
-(`trainer.metrics.Evaluator`, without the overestimation rollouts). Prints one row per chosen
+(`trainer.evaluator.Evaluator`, without the overestimation rollouts). Prints one row per chosen
 agent (return mean and std over the episodes, and the success rate on MetaWorld) and writes the
 rows as Parquet (`--out`, default RUN_DIR/eval.parquet). The run directory is only read. With
 `--seed` the run's own evaluation seed (env_seed + 2 + the point's index) and its episode count,
@@ -143,10 +143,10 @@ def evaluate(trainer, chosen: Sequence[int], episodes: int, seed: int) -> list[d
   """`episodes` evaluation episodes of every agent (batched), as rows of the `chosen` ones."""
   import torch
 
-  from bitterwarp.trainer import metrics, results_schema
+  from bitterwarp.trainer import evaluator, results_schema
 
   cfg = trainer.cfg
-  ev = metrics.Evaluator(
+  ev = evaluator.Evaluator(
     trainer.task,
     [s for _, s in trainer.agent_list],
     episodes,

@@ -35,11 +35,11 @@ CRITIC_CHOICES = ("none", "cdq", "top", "gpl")
 NETWORK_CHOICES = ("none", "ln", "sn", "wd")
 PLASTICITY_CHOICES = ("none", "res", "crelu", "sam", "redo")
 
-# The dormant-neuron metric's threshold (Sokar et al. 2023, eq. 1: a unit is tau-dormant when its
-# batch-mean |activation|, divided by the layer's mean, is <= tau). Sokar et al. report tau = 0.025
-# as their default for the dormant fraction (and 0.1 in some figures); we log tau = 0.025. This is
-# the metric's threshold, not ReDo's recycling threshold (`RedoConfig.tau`, 0 for SAC).
-DORMANT_TAU = 0.025
+# Clipped double Q-learning (CDQ; Fujimoto et al. 2018) as a critic-target rule: the target is
+# mean - beta * std over the critic pair with the population std |q1 - q2| / 2, so beta = 1 gives
+# mean - |q1 - q2| / 2 = min(q1, q2), the CDQ target (`trainer.targets.penalized`). With the
+# unbiased std (torch.std's default, |q1 - q2| / sqrt(2)) beta = 1 would penalize more than CDQ.
+CDQ_BETA = 1.0
 
 # Evaluation points a run's score averages (the study's report: the mean of the last 10); a run
 # with fewer is not scored.
@@ -142,7 +142,7 @@ class CriticTargetConfig:
   """The critic-target rule: target = ensemble mean - beta * population std of the two critics.
 
   Attributes:
-    kind: "none" (beta = 0), "cdq" (beta = 1: equals min(Q1, Q2); Fujimoto et al. 2018),
+    kind: "none" (beta = 0), "cdq" (beta = `CDQ_BETA` = 1: equals min(Q1, Q2); Fujimoto et al. 2018),
       "top" (bandit over beta), "gpl" (beta learned online).
     beta: the fixed beta of "none" and "cdq" (unused by "top" and "gpl").
     top: TOP's bandit settings.
@@ -313,7 +313,7 @@ def parse(name: str, sac: SACConfig | None = None) -> AgentConfig:
   ):
     if part not in choices:
       raise _invalid(name, f"unknown {group} part {part!r}")
-  beta = {"none": 0.0, "cdq": 1.0}.get(c, 0.0)
+  beta = {"none": 0.0, "cdq": CDQ_BETA}.get(c, 0.0)
   return AgentConfig(
     name=f"{c}+{n}+{p}",
     sac=sac or SACConfig(),

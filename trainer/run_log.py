@@ -1,9 +1,10 @@
 """Run outputs: a Parquet file of every evaluation point, TensorBoard scalars.
 
 `metrics.parquet` holds one row per (agent, evaluation point), in the results schema
-(`trainer/results_schema.py`: the same columns as a sweep's results), rewritten whole (temp file + rename)
-at every evaluation point, so a reader never sees a partial file and a resumed run, which restores
-the rows from its checkpoint, rewrites exactly what the straight run would have. TensorBoard
+(`trainer/results_schema.py`: the same columns as a sweep's results), rewritten whole and
+atomically (`files.atomic_write`) at every evaluation point, so a reader never sees a partial
+file and a resumed run, which restores the rows from its checkpoint, rewrites exactly what the
+straight run would have. TensorBoard
 event files go to `tb/`; a run resumed from step N opens its writer with `purge_step` N + 1 (the
 checkpoint at N follows every event logged at N), so TensorBoard drops the events a killed run
 wrote after its last checkpoint and keeps the evaluation point at N.
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from bitterwarp.trainer import results_schema
+from bitterwarp.trainer import files, results_schema
 
 PARQUET_NAME = "metrics.parquet"
 
@@ -24,14 +25,8 @@ PARQUET_NAME = "metrics.parquet"
 def write_parquet(path: str | os.PathLike, rows: list[dict]) -> None:
   """Writes results rows (dicts with the same keys) atomically as one Parquet table, with the
   columns of `results_schema.SCHEMA` first (`results_schema.table`)."""
-  path = Path(path)
-  tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-  try:
-    pq.write_table(results_schema.table(rows), tmp)
-    os.replace(tmp, path)
-  except BaseException:
-    tmp.unlink(missing_ok=True)
-    raise
+  with files.atomic_write(path) as f:
+    pq.write_table(results_schema.table(rows), f)
 
 
 def read_parquet(path: str | os.PathLike) -> list[dict]:
