@@ -27,13 +27,14 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
 TASK = "cartpole-swingup"
 # A tiny CPU run: 2 configs x 2 seeds, 300 env steps (evaluation points at 150 and 300, a
-# checkpoint at each), 100-step episodes.
+# checkpoint at each: fewer points than the report scores, so --allow-few-evals), 100-step episodes.
 TINY = [
   "--task", TASK, "--configs", "none+none+none", "cdq+ln+res", "--seeds", "0", "1",
   "--total-steps", "300", "--eval-interval", "150", "--checkpoint-interval", "150", "--random-steps", "100",
   "--worlds-per-agent", "2", "--hidden", "32", "32", "--batch-size", "32", "--metric-batch", "32",
   "--eval-episodes", "2", "--overest-states", "1", "--overest-rollouts", "1", "--episode-len", "100",
   "--replay-capacity", "10000", "--val-capacity", "2000", "--device", "cpu", "--no-progress",
+  "--allow-few-evals",
 ]  # fmt: skip
 
 

@@ -718,3 +718,18 @@ def test_ctrl_c_checkpoints_the_workers_then_resumes_to_the_reference_results(
     led.close()
   assert _run(_cmd(spec_file, out), log_path) == 0, _log_tail(log_path)
   _assert_tables_equal(sweep.read_results(out), ref_table)
+
+
+def test_former_module_names_are_the_moved_modules():
+  """`bitterwarp.trainer.sweep` and `.report` (before trainer/study/) name the moved modules, and a
+  worker started under the former name by an earlier driver runs the moved worker."""
+  from bitterwarp.trainer import report as old_report
+  from bitterwarp.trainer import sweep as old_sweep
+  from bitterwarp.trainer.study import report as new_report
+
+  assert old_sweep is sweep and old_report is new_report
+  # The former entry point runs the moved module's (here: its usage line, given no worker).
+  proc = subprocess.run(
+    [sys.executable, "-m", "bitterwarp.trainer.sweep"], capture_output=True, text=True, timeout=120
+  )
+  assert proc.returncode != 0 and "usage: python -m bitterwarp.trainer.study.sweep worker" in proc.stderr
