@@ -223,7 +223,7 @@ def test_report_bad_input_is_one_line_errors(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
-  args = report_cli.Args(results=text, baseline="none+bn+none")
+  args = report_cli.Args(results=(text,), baseline="none+bn+none")
   text.write_bytes(b"PAR1")
   assert "--baseline: invalid config name 'none+bn+none'" in report_cli._input_error(args)
 

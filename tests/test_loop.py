@@ -284,8 +284,9 @@ def test_evaluation_at_a_reset_step_sees_the_agent_before_the_reset(tmp_path):
   assert sorted({s for _, s in by}) == [40, 80, 100]
   for step in (40, 80):
     a, b = dict(by[("none+none+none", step)]), dict(by[("none+none+res", step)])
-    for r in (a, b):
-      del r["config"], r["agent"]
+    for r in (a, b):  # the columns that name the agent
+      for k in ("config", "critic", "network", "plasticity", "run_id", "agent"):
+        del r[k]
     assert_tree_equal(a, b, f"step {step}")
   assert by[("none+none+none", 100)]["return"] != by[("none+none+res", 100)]["return"]
 

@@ -122,8 +122,8 @@ def test_contact_count_matches_c(task):
   wp.launch(
     humanoid_mod._propose,
     dim=n,
-    inputs=[t.jnt_type, t.jnt_limited, t.jnt_range, t.jnt_qposadr, t.qpos0]
-    + [world.rng_seed, 7, 0, pending, world.episode, world.rng_key],
+    inputs=[t.jnt_type, t.jnt_limited, t.jnt_range, t.jnt_qposadr, t.qpos0, 7]
+    + [world.rng_seed, 0, pending, world.episode, world.rng_key],
     outputs=[s.qpos],
     device=world.device,
   )
