@@ -49,6 +49,11 @@ class Args:
   """Env steps of each task's CPU run (one evaluation at the end, so every kernel runs)."""
   since: float = 0.0
   """Pack the entries compiled after this Unix time (0: this run's start), e.g. to join runs."""
+  train: bool = True
+  """Run each task's short training run (the kernels of `bitterwarp-train`)."""
+  bench: bool = False
+  """Also run `tools.bench`'s paths on each task (raw `mjw.step`, both noslip passes), so that a
+  benchmark on the GPU compiles nothing either."""
 
 
 class LaunchRecorder:
@@ -92,6 +97,15 @@ def exercise(task: str, steps: int) -> None:
       hidden=(32, 32), batch_size=32, progress=False, tensorboard=False, val_every=4,
     )
     Trainer(cfg, resume=False).run()
+
+
+def exercise_bench(task: str) -> None:
+  """One tiny CPU run of `tools.bench` on `task`: the env step, raw `mjw.step` and the same-path
+  physics, with mujoco_warp's noslip pass and the tiled one (where it applies)."""
+  from bitterwarp.tools import bench
+
+  bench.main(["--device", "cpu", "--tasks", task, "--nworlds", "2", "--steps", "1", "--repeats", "1",
+              "--warmup", "1", "--skip-dm-control", "--no-uncaptured", "--noslip", "mujoco_warp", "tiled"])
 
 
 def variants(wp, recorder: LaunchRecorder):
@@ -152,7 +166,10 @@ def main(argv: list[str] | None = None) -> None:
   with LaunchRecorder(wp) as recorder:
     for task in args.tasks:
       t = time.perf_counter()
-      exercise(task, args.steps)
+      if args.train:
+        exercise(task, args.steps)
+      if args.bench:
+        exercise_bench(task)
       print(f"{task}: CPU run done in {time.perf_counter() - t:.0f} s", flush=True)
   todo = variants(wp, recorder)
   print(f"compiling {len(todo)} module variants for sm_{args.arch} ({args.threads} at a time)", flush=True)

@@ -36,6 +36,7 @@ import tyro
 import warp as wp
 
 from bitterwarp import tasks as task_registry
+from bitterwarp.kernels import noslip as noslip_lib
 from bitterwarp.kernels import world as world_lib
 from bitterwarp.tools import bench
 
@@ -66,6 +67,8 @@ class Config:
   torch.profiler (CUPTI sees Warp's launches), on the CPU from the host launch timings"""
   out: pathlib.Path | None = None
   """write the results as JSON to this path"""
+  noslip: str = "mujoco_warp"
+  """noslip pass: "mujoco_warp" (its own) or "tiled" (`bitterwarp.kernels.noslip`)"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -370,7 +373,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     raise SystemExit(
       f"bitterwarp-profile: error: unknown task {cfg.task!r}; valid: {', '.join(task_registry.names())}"
     )
-  result = profile_step(cfg, argv)
+  if cfg.noslip not in bench.NOSLIP_VARIANTS:
+    raise SystemExit(f"bitterwarp-profile: error: --noslip takes one of {', '.join(bench.NOSLIP_VARIANTS)}")
+  noslip_lib.install(cfg.noslip == "tiled")
+  try:
+    result = profile_step(cfg, argv)
+  finally:
+    noslip_lib.install(False)
   print(markdown(result, cfg.top))
   if cfg.trace is not None:
     print(f"\nChrome trace: {cfg.trace}", file=sys.stderr)

@@ -9,6 +9,8 @@
 #   bash tools/dev/gpu_loop.sh baseline   # ten dm_control SAC processes; MJX next to our env step
 #                                         # (carry .mjx: the wheels of tools/bench_mjx.py's stack)
 #   bash tools/dev/gpu_loop.sh curves     # the DMC curve grid to 200k steps, in the background
+#   bash tools/dev/gpu_loop.sh envbench dmc|dog|mw   # env step vs raw mujoco_warp, same states, both
+#                                         # noslip passes; dog adds its profile with each pass
 # .device/6 holds the Warp kernels compiled here ahead of time (`python -m tools.aot_cache --tasks
 # hopper-hop acrobot-swingup humanoid-walk cartpole-swingup --out .device/6`).
 set -u -o pipefail
@@ -66,8 +68,28 @@ curves)
   NAME=dmc GRID=docs/study/curves_dmc.toml.in STEPS=200000 TASKS='"hopper-hop", "acrobot-swingup"' \
     CORUN=2 DEADLINE=${DEADLINE:-565} KILL_MARGIN=15 bash tools/dev/gpu_job.sh study_bg
   ;;
+envbench)
+  # The env step against raw mjw.step and the same-path physics at 16, 1,024 and 8,192 worlds
+  # (docs/benchmarks.md, "Against raw mujoco_warp"), one task group per call
+  case ${2:-} in
+    dmc) tasks="acrobot-swingup hopper-hop humanoid-walk humanoid-run quadruped-run" ;;
+    dog) tasks="dog-run dog-trot" ;;
+    mw) tasks="mw-reach mw-push mw-hammer mw-sweep mw-coffee-push mw-stick-pull mw-hand-insert" ;;
+    *) echo "usage: bash tools/dev/gpu_loop.sh envbench dmc|dog|mw" >&2; exit 2 ;;
+  esac
+  # shellcheck disable=SC2086
+  run "envbench_$2" "${LIMIT:-500}" python -m tools.bench --device cuda:0 --skip-dm-control --no-uncaptured \
+    --steps 10 --repeats 3 --warmup 3 --nworlds 16 1024 8192 --noslip mujoco_warp tiled \
+    --out "$OUT/envbench_$2.json" --tasks $tasks
+  if [[ $2 == dog ]]; then
+    for v in mujoco_warp tiled; do
+      TAIL=25 run "profile_dog_$v" 120 python -m tools.profile --device cuda:0 --task dog-run --nworld 1024 \
+        --steps 3 --repeats 3 --warmup 2 --top 15 --noslip $v --out "$OUT/profile_dog_$v.json"
+    done
+  fi
+  ;;
 *)
-  echo "usage: bash tools/dev/gpu_loop.sh setup|small|large|baseline|curves" >&2
+  echo "usage: bash tools/dev/gpu_loop.sh setup|small|large|baseline|curves|envbench" >&2
   exit 2
   ;;
 esac
