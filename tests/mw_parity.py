@@ -471,24 +471,32 @@ def world_rollouts(
   return {k: (ret[h], succ[h], length[h]) for k, h in zip(("scripted", "random"), half, strict=True)}
 
 
-def check_rollouts(task, env, pol, episodes: int, seed: int = 5, paired: bool = False) -> dict:
+def check_rollouts(task, pol, episodes: int, ref: dict, seed: int = 5) -> dict:
   """Scripted and random policy: mean return and success rate agree (bootstrap CI, alpha 0.01).
 
-  `paired`: the reference's episode i starts from world i's layout and the CI is a paired
-  bootstrap of the per-episode differences, for tasks whose return depends on the layout more
-  than on the physics (hammer: the scripted return runs from about 2100 to 3500 with the hammer's
-  x); the layout distribution itself is `check_reset_distribution`'s.
+  `episodes` World episodes per policy against the recorded metaworld episodes `ref`
+  (`rollout_refs.load`). A paired recording (`ref["paired"]`) started its episode i from world i's
+  layout, the CI is then a paired bootstrap of the per-episode differences, for tasks whose return
+  depends on the layout more than on the physics (hammer: the scripted return runs from about 2100
+  to 3500 with the hammer's x); the layout distribution itself is `check_reset_distribution`'s.
   """
+  paired = ref["paired"]
   layouts = [] if paired else None
   world = world_rollouts(task, pol, episodes, seed, layouts)
+  if paired:
+    assert episodes == ref["episodes"] and seed == ref["world_seed"], (episodes, seed, ref["note"])
+    recorded = np.concatenate([ref["scripted"]["rand_vecs"], ref["random"]["rand_vecs"]])
+    np.testing.assert_array_equal(
+      layouts[0], recorded, err_msg=f"the World's layouts are not the recorded ones; {ref['note']}"
+    )
   report = {}
-  for j, (k, p) in enumerate((("scripted", pol), ("random", None))):
+  for k in ("scripted", "random"):
     rw, sw, lw = world[k]
-    rv = layouts[0][j * episodes : (j + 1) * episodes] if paired else None
-    rd, sd = ref_rollouts(env, p, episodes, seed + (1 if p is not None else 2), rv)
+    rd, sd = ref[k]["returns"], ref[k]["success"]
     assert (lw == task.spec.episode_len).all()
     rep = {
-      "episodes": episodes,
+      "episodes_world": episodes,
+      "episodes_ref": int(rd.size),
       "return_world": float(rw.mean()),
       "return_ref": float(rd.mean()),
       "success_world": float(sw.mean()),
@@ -499,13 +507,13 @@ def check_rollouts(task, env, pol, episodes: int, seed: int = 5, paired: bool = 
     rep["return_ci99"] = [lo, hi]
     if paired:
       rep["paired"] = True
-    assert lo <= 0.0 <= hi, (k, rep)
+    assert lo <= 0.0 <= hi, (k, rep, ref["note"])
     if sw.std() + sd.std() > 0:
       lo, hi = ci(sw, sd)
       rep["success_ci99"] = [lo, hi]
-      assert lo <= 0.0 <= hi, (k, rep)
+      assert lo <= 0.0 <= hi, (k, rep, ref["note"])
     else:
-      assert sw.mean() == sd.mean(), (k, rep)
+      assert sw.mean() == sd.mean(), (k, rep, ref["note"])
     report[k] = rep
   return report
 

@@ -337,14 +337,20 @@ def random_returns_world(task, episodes: int, seed: int = 1) -> tuple[np.ndarray
   return ret, length, trunc
 
 
-def random_returns_dm(env, episodes: int, seed: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def random_returns_dm(
+  env, episodes: int, seed: int = 2, steps: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+  """Returns and lengths of `episodes` uniform-random dm_control episodes (at most `steps` steps each).
+
+  The initial states come from the env's task RNG as it is: `rollout_refs` re-seeds it first.
+  """
   rng = np.random.default_rng(seed)
   spec = env.action_spec()
   rets, lens = [], []
   for _ in range(episodes):
     ts = env.reset()
     r, n = 0.0, 0
-    while not ts.last():
+    while not ts.last() and n != steps:
       ts = env.step(rng.uniform(spec.minimum, spec.maximum))
       r += ts.reward or 0.0
       n += 1
@@ -353,20 +359,26 @@ def random_returns_dm(env, episodes: int, seed: int = 2) -> tuple[np.ndarray, np
   return np.array(rets), np.array(lens)
 
 
-def check_rollout_returns(task, env, episodes: int) -> dict:
-  """Episode lengths and truncation agree; mean random-policy returns agree (bootstrap, 1%)."""
+def check_rollout_returns(task, episodes: int, ref: dict) -> dict:
+  """Episode lengths and truncation agree; mean random-policy returns agree (bootstrap, 1%).
+
+  `episodes` World episodes (one per world) against the recorded dm_control episodes `ref`
+  (`rollout_refs.load`).
+  """
   rw, lw, tw = random_returns_world(task, episodes)
-  rd, ld = random_returns_dm(env, episodes)
-  assert (lw == task.spec.episode_len).all() and (ld == task.spec.episode_len).all()
+  rd, ld = ref["returns"], ref["lengths"]
+  assert (lw == task.spec.episode_len).all(), "a World episode ended before the time limit"
+  assert (ld == task.spec.episode_len).all(), f"a recorded episode ended early; {ref['note']}"
   assert tw.all(), "a time-limit end must be a truncation, not a termination"
   lo, hi = bootstrap_diff_ci(rw, rd)
   report = {
-    "episodes": episodes,
+    "episodes_world": episodes,
+    "episodes_dm": int(rd.size),
     "mean_world": float(rw.mean()),
     "mean_dm": float(rd.mean()),
     "ci99": [lo, hi],
   }
-  assert lo <= 0.0 <= hi, report
+  assert lo <= 0.0 <= hi, (report, ref["note"])
   return report
 
 

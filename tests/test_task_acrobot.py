@@ -5,6 +5,7 @@ import pytest
 import torch
 
 import parity
+import rollout_refs
 from bitterwarp import tasks
 from bitterwarp.kernels.world import World
 
@@ -85,9 +86,15 @@ def test_rk4_trajectory(task):
 
 
 def test_rollout_returns(task):
-  # Random-policy returns are heavy-tailed (median ~0.03, std ~9, mean ~3): with 300 episodes, not 100,
-  # the half-width of the 99% CI of the difference (~1.9) falls below the mean return.
-  parity.write_report(NAME, {"rollout": parity.check_rollout_returns(task, task.env, 300)})
+  # Random-policy returns are heavy-tailed (median ~0.03, std ~9, mean ~3): with 300 episodes a side, not
+  # 100, the half-width of the 99% CI of the difference (~1.9) falls below the mean return. The 300
+  # dm_control episodes are recorded (rollout_refs.REFS): they were most of this test's time.
+  report = parity.check_rollout_returns(task, 300, rollout_refs.load(NAME))
+  parity.write_report(NAME, {"rollout": report})
+
+
+def test_rollout_reference_is_live(task):
+  rollout_refs.check_live(NAME, task.env)
 
 
 def test_initial_distribution(task):

@@ -3,7 +3,8 @@
 Dog is slow on the CPU (dm_control steps ~750 control steps/s; mujoco_warp on 2 CPU cores
 about 25 world-steps/s), so the CI sizes below are small. The full versions, for a GPU run:
 ONE_STEP_STATES = 400, ROLLOUT_WORLD_EPISODES = ROLLOUT_DM_EPISODES = 100 at ROLLOUT_STEPS = 1000
-(whole episodes, then `parity.check_rollout_returns`), INITIAL_RESETS = 2000.
+(whole episodes, then `parity.check_rollout_returns`; the dm_control side is recorded, so its
+sizes are `rollout_refs.REFS`'s, recorded by `python -m tools.dev.record_refs`), INITIAL_RESETS = 2000.
 """
 
 import copy
@@ -15,6 +16,7 @@ import torch
 import warp as wp
 
 import parity
+import rollout_refs
 from bitterwarp import tasks
 from bitterwarp.kernels.world import World
 from bitterwarp.tasks.dmc import reference_env
@@ -22,8 +24,8 @@ from bitterwarp.tasks.dmc import reference_env
 NAME = "dog-trot"
 ONE_STEP_STATES = 120
 ROLLOUT_WORLD_EPISODES = 8
-ROLLOUT_DM_EPISODES = 100
-ROLLOUT_STEPS = 100
+ROLLOUT_DM_EPISODES = rollout_refs.REFS[NAME].episodes  # recorded (tests/rollout_refs.py)
+ROLLOUT_STEPS = rollout_refs.REFS[NAME].steps
 INITIAL_RESETS = 300
 RESET_WORLDS = 16
 ONE_STEP_BUFFERS = {"nconmax": 256, "njmax": 1024}
@@ -141,22 +143,16 @@ def _returns_world(task, episodes: int, steps: int) -> tuple[np.ndarray, np.ndar
   return ret, world.torch.episode.numpy()
 
 
-def _returns_dm(env, episodes: int, steps: int) -> np.ndarray:
-  rng = np.random.default_rng(2)
-  spec = env.action_spec()
-  rets = np.zeros(episodes)
-  for e in range(episodes):
-    env.reset()
-    for _ in range(steps):
-      rets[e] += env.step(rng.uniform(spec.minimum, spec.maximum)).reward or 0.0
-  return rets
-
-
 def test_rollout_returns(task):
-  """Mean random-policy return over the first ROLLOUT_STEPS steps (bootstrap CI, 1%)."""
+  """Mean random-policy return over the first ROLLOUT_STEPS steps (bootstrap CI, 1%).
+
+  The ROLLOUT_DM_EPISODES dm_control episodes are recorded (rollout_refs.REFS).
+  """
+  ref = rollout_refs.load(NAME)
   rw, episode = _returns_world(task, ROLLOUT_WORLD_EPISODES, ROLLOUT_STEPS)
   assert (episode == 1).all()  # every world ended its episode exactly at the limit and reset
-  rd = _returns_dm(task.env, ROLLOUT_DM_EPISODES, ROLLOUT_STEPS)
+  rd = ref["returns"]
+  assert (ref["lengths"] == ROLLOUT_STEPS).all(), ref["note"]
   lo, hi = parity.bootstrap_diff_ci(rw, rd)
   report = {
     "episodes_world": ROLLOUT_WORLD_EPISODES,
@@ -166,8 +162,12 @@ def test_rollout_returns(task):
     "mean_dm": float(rd.mean()),
     "ci99": [lo, hi],
   }
-  assert lo <= 0.0 <= hi, report
+  assert lo <= 0.0 <= hi, (report, ref["note"])
   parity.write_report(NAME, {"rollout": report})
+
+
+def test_rollout_reference_is_live(task):
+  rollout_refs.check_live(NAME, task.env)
 
 
 def test_initial_distribution(task):

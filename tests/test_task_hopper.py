@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import parity
+import rollout_refs
 from bitterwarp import tasks
 
 NAME = "hopper-hop"
@@ -36,7 +37,13 @@ def test_one_step(task):
 
 
 def test_rollout_returns(task):
-  parity.write_report(NAME, {"rollout": parity.check_rollout_returns(task, task.env, 100)})
+  # 100 World episodes against the 100 recorded dm_control ones (rollout_refs.REFS).
+  report = parity.check_rollout_returns(task, 100, rollout_refs.load(NAME))
+  parity.write_report(NAME, {"rollout": report})
+
+
+def test_rollout_reference_is_live(task):
+  rollout_refs.check_live(NAME, task.env)
 
 
 def test_initial_distribution(task):

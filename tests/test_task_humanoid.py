@@ -9,6 +9,7 @@ import pytest
 import warp as wp
 
 import parity
+import rollout_refs
 from bitterwarp import tasks
 from bitterwarp.kernels.world import World
 from bitterwarp.tasks import humanoid as humanoid_mod
@@ -16,11 +17,12 @@ from bitterwarp.tasks.dmc import contacts_per_world
 
 NAME = "humanoid-walk"
 
-# Random-policy episodes (one per world) in the rollout-return check: the full check, 100.
-# On the 2-core dev CPU, shared with other jobs, 100 episodes took 3.5-5.3 minutes of wall time (about
-# 2.5 minutes of CPU: 1000 steps of 100 worlds plus dm_control's 100 episodes); the rest of this file
-# takes ~15 s. Set BITTERWARP_HUMANOID_EPISODES lower for a quick run.
-ROLLOUT_EPISODES = int(os.environ.get("BITTERWARP_HUMANOID_EPISODES", "100"))
+# World episodes (one per world) of the rollout-return check, against 500 recorded dm_control
+# episodes (rollout_refs.REFS). The CI's half-width scales with sqrt(1/n_world + 1/n_ref): 60 and 500
+# give 0.137 sigma, below the 0.141 sigma of the former 100 live against 100 World episodes, and the
+# World side, which dominated (100 worlds: ~0.085 s a step on the 2-core CPU, 1000 steps; dm_control
+# ~0.4 s an episode), is 60% of it. BITTERWARP_HUMANOID_EPISODES sets another count.
+ROLLOUT_EPISODES = int(os.environ.get("BITTERWARP_HUMANOID_EPISODES", "60"))
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +107,12 @@ def test_one_step_other_rewards(name):
 
 @pytest.mark.slow
 def test_rollout_returns(task):
-  parity.write_report(NAME, {"rollout": parity.check_rollout_returns(task, task.env, ROLLOUT_EPISODES)})
+  report = parity.check_rollout_returns(task, ROLLOUT_EPISODES, rollout_refs.load(NAME))
+  parity.write_report(NAME, {"rollout": report})
+
+
+def test_rollout_reference_is_live(task):
+  rollout_refs.check_live(NAME, task.env)
 
 
 def test_initial_distribution(task):

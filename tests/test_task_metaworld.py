@@ -14,6 +14,7 @@ import pytest
 
 import mw_parity
 import parity
+import rollout_refs
 from bitterwarp import tasks
 from bitterwarp.tasks import metaworld as mw
 from bitterwarp.tasks import metaworld_ref
@@ -82,7 +83,10 @@ class Case:
     reset_draws: resets of the distribution check; support_tol: its support tolerance.
     robot_contact: the fewest one-step states with a robot contact (None: not checked).
     resting_exact: `check_one_step`'s rule for resting states.
-    paired_rollouts: rollouts paired by layout.
+    rollout_episodes: World episodes per policy of the rollout check, against the recorded
+      metaworld episodes (rollout_refs.REFS: 100 per policy, or, paired by layout, one per world).
+      The CI's half-width scales with sqrt(1/n_world + 1/n_ref): 12 against 100 give 0.305 sigma,
+      below the 0.316 sigma of the former 20 live against 20 World episodes.
     rollouts_xfail: the reason the rollout comparison is a known, strict failure ("" if none).
   """
 
@@ -93,7 +97,7 @@ class Case:
   support_tol: float = 0.05
   robot_contact: int | None = 10
   resting_exact: bool = True
-  paired_rollouts: bool = False
+  rollout_episodes: int = 12
   rollouts_xfail: str = ""
 
 
@@ -113,9 +117,9 @@ CASES = (
     rollouts_xfail=(
       "known physics gap: with the mug held in the closed gripper, the mug slips sideways out of the "
       "fingers in C MuJoCo 4.0.1 for about half of the layouts (robust to 1e-6 layout perturbations) "
-      "and stays held in mujoco_warp (float32), so the scripted return differs (20 episodes: world "
-      "4423, metaworld 2672-2920, CI99 of the difference excludes 0); scripted success (1.0 both) and "
-      "the random policy (world 22.5, metaworld 24.2) agree"
+      "and stays held in mujoco_warp (float32), so the scripted return differs (world 4418 over 12 "
+      "episodes, metaworld 2822 over 100 recorded ones, CI99 of the difference [1084, 2106]); scripted "
+      "success (1.0 both) and the random policy (20 episodes each: world 22.5, metaworld 24.2) agree"
     ),
   ),
   Case("mw-stick-pull", "stick-pull-v3", layout=STICK_LAYOUT),  # the scripted policy grasps the stick
@@ -126,9 +130,9 @@ CASES = (
     # cylinder's table contacts (2-5e-5 m deep; which one alternates) where C finds both, so resting
     # states are held to the contact bounds (the symptom of mujoco_warp issue 1555, not traced further).
     resting_exact=False,
-    # Paired by layout: the scripted return runs from about 2100 to 3500 with the hammer's start x,
-    # so 20 unpaired episodes compare layout draws more than physics.
-    paired_rollouts=True,
+    # Paired by layout (rollout_refs.REFS): the scripted return runs from about 2100 to 3500 with the
+    # hammer's start x, so 20 unpaired episodes compare layout draws more than physics.
+    rollout_episodes=20,
   ),
   Case("mw-sweep", "sweep-v3"),
 )
@@ -137,6 +141,8 @@ _BY_NAME = {c.name: c for c in CASES}
 
 def test_cases_cover_every_metaworld_task():
   assert sorted(_BY_NAME) == sorted(n for n in tasks.names() if tasks.suite(n) == "metaworld")
+  for c in CASES:  # the recorded rollouts are of the same metaworld env
+    assert rollout_refs.REFS[c.name].env == c.env, c.name
 
 
 @pytest.fixture(scope="module", params=[c.name for c in CASES])
@@ -207,12 +213,17 @@ def test_one_step(case, task, env, states):
 
 
 @pytest.mark.slow
-def test_rollouts(request, case, task, env):
+def test_rollouts(request, case, task):
   if case.rollouts_xfail:
     request.applymarker(pytest.mark.xfail(strict=True, reason=case.rollouts_xfail))
   pol = metaworld_ref.policy(case.env)
-  report = mw_parity.check_rollouts(task, env, pol, episodes=20, paired=case.paired_rollouts)
+  ref = rollout_refs.load(case.name)
+  report = mw_parity.check_rollouts(task, pol, case.rollout_episodes, ref)
   parity.write_report(case.name, {"rollouts": report})
+
+
+def test_rollout_reference_is_live(case):
+  rollout_refs.check_live(case.name)
 
 
 # -- hand-insert: the box-box collider -----------------------------------------------------------

@@ -10,15 +10,18 @@ import warp as wp
 from dm_control.suite.quadruped import _find_non_contacting_height
 
 import parity
+import rollout_refs
 from bitterwarp import tasks
 from bitterwarp.kernels.world import World
 
 NAME = "quadruped-run"
 
-# Random-policy episodes (one per world) in the rollout-return check. The full check (100) took
-# 136 s on this 2-core CPU (1000 steps of 100 worlds at ~0.12 s a step, plus dm_control's 100
-# episodes at ~0.23 s each), the whole file 2 min 52 s. BITTERWARP_QUADRUPED_EPISODES lowers it.
-ROLLOUT_EPISODES = int(os.environ.get("BITTERWARP_QUADRUPED_EPISODES", "100"))
+# World episodes (one per world) of the rollout-return check, against 500 recorded dm_control
+# episodes (rollout_refs.REFS). The CI's half-width scales with sqrt(1/n_world + 1/n_ref): 60 and 500
+# give 0.137 sigma, below the 0.141 sigma of the former 100 live against 100 World episodes, and the
+# World side, which dominated (100 worlds: 0.03-0.12 s a step on the 2-core CPU, 1000 steps;
+# dm_control ~0.2 s an episode), is 60% of it. BITTERWARP_QUADRUPED_EPISODES sets another count.
+ROLLOUT_EPISODES = int(os.environ.get("BITTERWARP_QUADRUPED_EPISODES", "60"))
 
 
 @pytest.fixture(scope="module")
@@ -160,9 +163,13 @@ def test_one_step_walk():
 
 def test_rollout_returns(task):
   t0 = time.perf_counter()
-  report = parity.check_rollout_returns(task, task.env, ROLLOUT_EPISODES)
+  report = parity.check_rollout_returns(task, ROLLOUT_EPISODES, rollout_refs.load(NAME))
   report["seconds"] = time.perf_counter() - t0
   parity.write_report(NAME, {"rollout": report})
+
+
+def test_rollout_reference_is_live(task):
+  rollout_refs.check_live(NAME, task.env)
 
 
 def test_initial_distribution(task):

@@ -100,8 +100,10 @@ def mw_section(name: str, r: dict) -> str:
                      f"p95 {_e(d['p95'])}, max {_e(d['max'])}.")
   for pol, ro in r.get("rollouts", {}).items():
     lo, hi = ro["return_ci99"]
+    split = f"{ro.get('episodes_world')} (bitterwarp) / {ro.get('episodes_ref')} (metaworld)"
+    eps = ro.get("episodes", split)
     lines.append(
-      f"- {pol.capitalize()} policy, {ro['episodes']} episodes: return {ro['return_world']:.1f} (bitterwarp) "
+      f"- {pol.capitalize()} policy, {eps} episodes: return {ro['return_world']:.1f} (bitterwarp) "
       f"vs {ro['return_ref']:.1f} (metaworld), 99% CI of the difference [{lo:.1f}, {hi:.1f}]; success "
       f"{ro['success_world']:.2f} vs {ro['success_ref']:.2f}."
     )
