@@ -1429,6 +1429,10 @@ def run_sweep(
 ) -> SweepSummary:
   """Runs (or resumes) the grid to completion; see the module docstring.
 
+  The steps, in order: check the arguments and plan the new runs (nothing written yet), take the
+  out dir's lock, enter the plans into the ledger and recover what a killed driver left, start the
+  backend, then start and follow populations until none is left (or the deadline came), and sum up.
+
   Args:
     spec: the grid.
     out: the sweep's directory (ledger, populations, results).
@@ -1450,95 +1454,170 @@ def run_sweep(
   """
   t0 = time.perf_counter()
   out = Path(out)
+  _check_driver_args(backend, max_retries)
+  runs, plans, warnings = plan(spec, out, max(workers, 1))  # everything checked before anything is written
+  for w in warnings:
+    log.warning("%s", w)
+  lock = _take_lock(out)
+  led = Ledger(out / LEDGER_NAME)
+  be = None
+  bar = None
+  try:
+    _enter_plans(led, spec, plans, out)
+    be = _open_backend(backend, spec.loop.device, workers, threads, corun, ray_address, ray_num_cpus)
+    want = {r.run_id for r in runs}
+    mine = {r["pop_id"] for r in led.runs() if r["run_id"] in want}
+    bar = _Progress(progress, _steps_total(led, mine), _steps_done(led, mine))
+    stop_at = time.time() + stop_after if stop_after > 0 else None
+    drive = _Drive(out, led, be, bar, want, mine, max_retries, stop_at)
+    while True:
+      _launch(drive)
+      _follow(drive, poll_s)
+      bar.update(_steps_done(led, mine), _counts(led, want))
+      if _over(drive):
+        break
+    return _summary(drive, t0)
+  finally:
+    _shut_down(led, be, bar, lock, out)
+
+
+def _check_driver_args(backend: str, max_retries: int) -> None:
+  """Raises `SpecError` for a backend or a retry count the driver does not take."""
   if backend not in ("local", "ray"):
     raise SpecError(f"unknown backend {backend!r}: use local or ray")
   if max_retries < 0:
     raise SpecError(f"max_retries must be >= 0, got {max_retries}")
-  runs, plans, warnings = plan(spec, out, max(workers, 1))  # everything checked before anything is written
-  for w in warnings:
-    log.warning("%s", w)
+
+
+def _take_lock(out: Path) -> _DirLock:
+  """Makes the out dir and takes its `sweep.lock`; raises `SpecError` naming the driver that holds it."""
   out.mkdir(parents=True, exist_ok=True)
   try:
-    lock = _DirLock(out / LOCK_NAME)
+    return _DirLock(out / LOCK_NAME)
   except BlockingIOError:
     holder = _tail(out / LOCK_NAME, 200).strip()
     raise SpecError(
       f"another bitterwarp-sweep is running on {out} (pid, host: {holder}); wait for it"
     ) from None
-  led = Ledger(out / LEDGER_NAME)
-  be = None
-  bar = None
-  try:
-    if plans:
-      led.add(spec, plans)
+
+
+def _enter_plans(led: Ledger, spec: SweepSpec, plans: Sequence[PopulationPlan], out: Path) -> None:
+  """Adds the new populations, recovers what a killed driver left (`Ledger.recover`), makes results/."""
+  if plans:
+    led.add(spec, plans)
+  led.recover(out)
+  (out / RESULTS_DIR).mkdir(exist_ok=True)
+
+
+def _open_backend(
+  backend: str, device: str, workers: int, threads: int, corun: int, ray_address: str, ray_num_cpus: int
+) -> LocalBackend | RayBackend:
+  """The backend the driver hands populations to ("local" or "ray")."""
+  if backend == "local":
+    return LocalBackend(device, workers, threads, corun)
+  return RayBackend(device, ray_address, ray_num_cpus, threads)
+
+
+def _steps_total(led: Ledger, mine: set[str]) -> int:
+  """Agent env steps of the populations `mine`, all of them run to the end."""
+  pops = {p["pop_id"]: p for p in led.populations()}
+  return sum(pops[p]["n_agents"] * json.loads(pops[p]["train_config"])["total_steps"] for p in mine)
+
+
+def _steps_done(led: Ledger, mine: set[str]) -> int:
+  """Agent env steps the populations `mine` have made (to their last checkpoint; all when done or failed)."""
+  n = 0
+  for p in led.populations():
+    if p["pop_id"] not in mine:
+      continue
+    ts = json.loads(p["train_config"])["total_steps"]
+    n += p["n_agents"] * (ts if p["status"] in ("done", "failed") else min(p["last_step"], ts))
+  return n
+
+
+@dataclasses.dataclass
+class _Drive:
+  """What the driver's loop works on: the ledger, the backend, and the populations of this call."""
+
+  out: Path
+  led: Ledger
+  be: LocalBackend | RayBackend
+  bar: _Progress
+  want: set[str]  # run ids of the spec
+  mine: set[str]  # pop ids of those runs
+  max_retries: int
+  stop_at: float | None  # epoch seconds of the deadline (`stop_after`)
+  attempts_seen: dict[str, int] = dataclasses.field(default_factory=dict)  # `_report_attempts`'s
+  busy_until: dict[str, float] = dataclasses.field(default_factory=dict)  # locked by another process
+
+  def past_deadline(self) -> bool:
+    return self.stop_at is not None and time.time() >= self.stop_at
+
+
+def _launch(d: _Drive) -> None:
+  """Starts a bundle of pending populations on each free slot (none once the deadline has passed)."""
+  for slot in d.be.free_slots() if not d.past_deadline() else []:
+    bundle = _worker_tasks(d)
+    if not bundle:
+      break
+    for pop_id, _, _ in bundle:
+      d.led.start(pop_id, f"{socket.gethostname()}:{slot}")
+    d.be.submit(slot, bundle)
+
+
+def _worker_tasks(d: _Drive) -> list[tuple[str, dict, Path]]:
+  """The next bundle (`_bundle`) as the backend takes it: (pop_id, worker task, directory) each."""
+  bundle = []
+  for p in _bundle(d.led, d.mine, d.busy_until, set(d.be.running()), d.be.corun):
+    task = {"pop_id": p["pop_id"], "train_config": json.loads(p["train_config"])}
+    if d.stop_at is not None:
+      task["stop_at"] = d.stop_at
+    bundle.append((p["pop_id"], task, pop_dir(d.out, p["pop_id"]).resolve()))
+  return bundle
+
+
+def _follow(d: _Drive, poll_s: float) -> None:
+  """One poll of the workers (up to `poll_s`): what their attempts met, outcomes, new checkpoints."""
+  for pop_id in d.be.running():  # before poll: a worker that ends now reported its start already
+    _report_attempts(d.out, pop_id, d.attempts_seen, d.bar)
+  for o in d.be.poll(poll_s, d.out):
+    _report_attempts(d.out, o.pop_id, d.attempts_seen, d.bar)
+    _finish(d.led, d.out, o, d.max_retries, d.busy_until, d.bar)
+  for pop_id in d.be.running():
+    newest = _newest_checkpoint(pop_dir(d.out, pop_id))
+    if newest and newest[0] > d.led.population(pop_id)["last_step"]:
+      d.led.checkpoint(pop_id, f"{POPS_DIR}/{pop_id}/run/checkpoints/{newest[1]}", newest[0])
+
+
+def _over(d: _Drive) -> bool:
+  """No worker runs, and no population is left to start (or the deadline has passed)."""
+  return not d.be.running() and (_next(d.led, d.mine, {}, set()) is None or d.past_deadline())
+
+
+def _summary(d: _Drive, t0: float) -> SweepSummary:
+  """What the call did: runs per status, its populations, those failed for good (with their errors)."""
+  failed = [(p["pop_id"], p["error"]) for p in d.led.populations("failed") if p["pop_id"] in d.mine]
+  return SweepSummary(
+    out=d.out,
+    runs=_counts(d.led, d.want),
+    populations=len(d.mine),
+    failed=failed,
+    results=d.out / RESULTS_DIR,
+    wall_s=time.perf_counter() - t0,
+  )
+
+
+def _shut_down(led: Ledger, be, bar: _Progress | None, lock: _DirLock, out: Path) -> None:
+  """Closes the bar and the backend (which stops running workers), recovers, closes the ledger, unlocks."""
+  if bar is not None:
+    bar.close()
+  if be is not None:
+    be.close()
+  # Populations still running here were stopped by close(): back to pending, no failure counted.
+  with contextlib.suppress(Exception):
     led.recover(out)
-    (out / RESULTS_DIR).mkdir(exist_ok=True)
-    if backend == "local":
-      be = LocalBackend(spec.loop.device, workers, threads, corun)
-    else:
-      be = RayBackend(spec.loop.device, ray_address, ray_num_cpus, threads)
-    want = {r.run_id for r in runs}
-    pops = {p["pop_id"]: p for p in led.populations()}
-    mine = {r["pop_id"] for r in led.runs() if r["run_id"] in want}
-    total = sum(pops[p]["n_agents"] * json.loads(pops[p]["train_config"])["total_steps"] for p in mine)
-
-    def steps_done() -> int:
-      n = 0
-      for p in led.populations():
-        if p["pop_id"] not in mine:
-          continue
-        ts = json.loads(p["train_config"])["total_steps"]
-        n += p["n_agents"] * (ts if p["status"] in ("done", "failed") else min(p["last_step"], ts))
-      return n
-
-    bar = _Progress(progress, total, steps_done())
-    attempts_seen: dict[str, int] = {}
-    busy_until: dict[str, float] = {}
-    stop_at = time.time() + stop_after if stop_after > 0 else None
-    while True:
-      for slot in be.free_slots() if stop_at is None or time.time() < stop_at else []:
-        bundle = []
-        for p in _bundle(led, mine, busy_until, set(be.running()), be.corun):
-          task = {"pop_id": p["pop_id"], "train_config": json.loads(p["train_config"])}
-          if stop_at is not None:
-            task["stop_at"] = stop_at
-          bundle.append((p["pop_id"], task, pop_dir(out, p["pop_id"]).resolve()))
-        if not bundle:
-          break
-        for pop_id, _, _ in bundle:
-          led.start(pop_id, f"{socket.gethostname()}:{slot}")
-        be.submit(slot, bundle)
-      for pop_id in be.running():  # before poll: a worker that ends now reported its start already
-        _report_attempts(out, pop_id, attempts_seen, bar)
-      for o in be.poll(poll_s, out):
-        _report_attempts(out, o.pop_id, attempts_seen, bar)
-        _finish(led, out, o, max_retries, busy_until, bar)
-      for pop_id in be.running():
-        newest = _newest_checkpoint(pop_dir(out, pop_id))
-        if newest and newest[0] > led.population(pop_id)["last_step"]:
-          led.checkpoint(pop_id, f"{POPS_DIR}/{pop_id}/run/checkpoints/{newest[1]}", newest[0])
-      bar.update(steps_done(), _counts(led, want))
-      if not be.running() and (_next(led, mine, {}, set()) is None or (stop_at and time.time() >= stop_at)):
-        break
-    failed = [(p["pop_id"], p["error"]) for p in led.populations("failed") if p["pop_id"] in mine]
-    return SweepSummary(
-      out=out,
-      runs=_counts(led, want),
-      populations=len(mine),
-      failed=failed,
-      results=out / RESULTS_DIR,
-      wall_s=time.perf_counter() - t0,
-    )
-  finally:
-    if bar is not None:
-      bar.close()
-    if be is not None:
-      be.close()
-    # Populations still running here were stopped by close(): back to pending, no failure counted.
-    with contextlib.suppress(Exception):
-      led.recover(out)
-    led.close()
-    lock.release()
+  led.close()
+  lock.release()
 
 
 def _report_attempts(out: Path, pop_id: str, seen: dict[str, int], bar: _Progress) -> None:
