@@ -26,13 +26,16 @@ from bitterwarp.trainer.loop import TrainConfig, Trainer
 
 REPO = Path(__file__).resolve().parents[1]
 
-# A tiny run: 2 worlds, 20-step episodes, an evaluation point every 80 steps (10 in all).
+# A tiny run: 2 worlds, 20-step episodes, an evaluation point every 80 steps (5 in all: fewer than
+# the report scores, hence --allow-few-evals). The signal test stops it after the first point
+# (SIGINT) and after the next (SIGTERM), then resumes it to the end.
+TINY_STEPS = 400
 TINY = [
-  "--task", "cartpole-swingup", "--configs", "none+none+none", "--seeds", "0", "--total-steps", "800",
-  "--worlds-per-agent", "2", "--random-steps", "40", "--eval-interval", "80", "--eval-episodes", "1",
-  "--overest-states", "0", "--episode-len", "20", "--hidden", "16", "16", "--batch-size", "16",
-  "--metric-batch", "32", "--log-interval", "80", "--checkpoint-interval", "100000", "--device", "cpu",
-  "--val-every", "4",
+  "--task", "cartpole-swingup", "--configs", "none+none+none", "--seeds", "0",
+  "--total-steps", str(TINY_STEPS), "--worlds-per-agent", "2", "--random-steps", "40",
+  "--eval-interval", "80", "--eval-episodes", "1", "--overest-states", "0", "--episode-len", "20",
+  "--hidden", "16", "16", "--batch-size", "16", "--metric-batch", "32", "--log-interval", "80",
+  "--checkpoint-interval", "100000", "--device", "cpu", "--val-every", "4", "--allow-few-evals",
 ]  # fmt: skip
 
 
@@ -318,7 +321,7 @@ def test_train_checkpoints_on_sigint_and_sigterm_then_resumes(tmp_path):
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr
     step = int(line[0].split("at env step ")[1].split(":")[0])
     ckpt = checkpoint.CheckpointManager(out / "checkpoints", sweep=False).checkpoints()[-1]
-    assert ckpt[0] == step and 0 < step < 800  # the checkpoint at the signal's step (none is scheduled)
+    assert ckpt[0] == step and 0 < step < TINY_STEPS  # the checkpoint at the signal's (none is scheduled)
     steps.append(step)
     # The quiet start: one device line, none of Warp's, absl's or GLFW's noise on a CPU machine.
     assert "device: cpu" in stdout.splitlines()[0]
@@ -332,7 +335,7 @@ def test_train_checkpoints_on_sigint_and_sigterm_then_resumes(tmp_path):
   assert proc.returncode == 0, proc.stderr
   assert f"resumed from env step {steps[1]}" in proc.stdout and steps[1] > steps[0]
   tag = "eval/return/none+none+none/seed0"
-  assert _scalars(out / "tb", tag) == list(range(80, 801, 80))  # every point once, resumed ones too
+  assert _scalars(out / "tb", tag) == list(range(80, TINY_STEPS + 1, 80))  # every point once, resumed too
 
 
 # ---------------------------------------------------------------------------------------------

@@ -534,23 +534,55 @@ def test_ray_backend_survives_a_killed_worker(reference, spec_file, tmp_path):
     assert conn.execute("SELECT SUM(attempts) FROM populations").fetchone()[0] == 3
 
 
-# `--stop-after` budgets (s) of successive calls. They double, so each call gets further than the
+# `--stop-after` budgets (s) of successive calls, until one stops mid-run with a checkpoint; the
+# call after it has none and runs to the end. They double, so each call gets further than the
 # last whatever the CPU: worker start-up (imports, kernel load, restore) takes most of a 12 s call
 # on a slow one, and a fixed 12 s left 12 calls short of the end (CI, 2026-12-18). The first is
 # far below the grid's run time, so at least one call stops mid-run on a fast CPU too.
 _STOP_BUDGETS = (12, 24, 48, 96, 192, 384)
 
 
-def test_corun_with_stop_after_resumes_to_the_reference_results(reference, spec_file, tmp_path):
-  """Both populations co-run in one worker (`--corun 2`), the call stops at `--stop-after` with
-  checkpoints (exit 3, no failure counted), and reruns resume: the results equal the reference's."""
-  ref_out, ref_table = reference
-  out, log_path = tmp_path / "sweep", tmp_path / "log.txt"
+def _mid_run_checkpoint(out) -> bool:
+  steps = [int(p.name[5:-5]) for p in Path(out).glob("pops/*/run/checkpoints/ckpt-*.ckpt")]
+  return any(0 < s < STEPS for s in steps)
+
+
+@pytest.fixture(scope="module")
+def carried_corun(reference, spec_file, tmp_path_factory):
+  """One sweep for the two tests below, as when each call runs on a new machine whose disk goes with
+  it: both populations co-run in one worker (`--corun 2`); each call that stops at `--stop-after`
+  (exit 3) is followed by packing the sweep folder (`tools.dev.carry`), sending it back in pieces
+  of at most 2 files a call, gathering them and unpacking them into a new folder (the next
+  machine), and the old one is deleted. Returns (the last folder, the calls' exit codes, the log)."""
+  from bitterwarp.tools.dev import carry
+
+  tmp = tmp_path_factory.mktemp("carried")
+  out, log_path = tmp / "m0" / "sweep", tmp / "log.txt"
   codes = []
-  for budget in _STOP_BUDGETS:
-    codes.append(_run(_cmd(spec_file, out, "--corun", "2", "--stop-after", str(budget)), log_path))
+  for k, budget in enumerate(_STOP_BUDGETS):
+    stop = [] if 3 in codes and _mid_run_checkpoint(out) else ["--stop-after", str(budget)]
+    codes.append(_run(_cmd(spec_file, out, "--corun", "2", *stop), log_path))
     if codes[-1] != 3:
       break
+    carry.pack(out, tmp / f"pack{k}", piece_mib=0.5)
+    calls = []
+    for j in range(100):
+      calls.append(tmp / f"call{k}_{j}")
+      if carry.send(tmp / f"pack{k}", calls[-1], max_mib=1, max_files=2) == 0:
+        break
+    got = carry.gather(tuple(calls), "sweep", tmp / f"gathered{k}")
+    new = tmp / f"m{k + 1}" / "sweep"
+    carry.unpack(got.parent, new)
+    shutil.rmtree(out.parent)
+    out = new
+  return out, codes, log_path
+
+
+def test_corun_with_stop_after_resumes_to_the_reference_results(reference, carried_corun):
+  """Both populations co-run in one worker (`--corun 2`), the call stops at `--stop-after` with
+  checkpoints (exit 3, no failure counted), and reruns resume: the results equal the reference's."""
+  _, ref_table = reference
+  out, codes, log_path = carried_corun
   assert codes[-1] == 0 and 3 in codes, (codes, _log_tail(log_path))
   events = _assert_completed_once(out)
   led = _ledger(out)
@@ -564,32 +596,13 @@ def test_corun_with_stop_after_resumes_to_the_reference_results(reference, spec_
   _assert_tables_equal(sweep.read_results(out), ref_table)
 
 
-def test_sweep_carried_between_machines_resumes_to_the_reference_results(reference, spec_file, tmp_path):
-  """As when each call runs on a new machine whose disk goes with it: after every call that stops at
-  `--stop-after`, the sweep folder is packed (`tools.dev.carry`), sent back in pieces of at most 2
-  files a call, gathered, and unpacked into a new folder (the next machine), and the old one is
-  deleted. The runs resume from the carried checkpoints, and the results equal the reference's."""
-  from bitterwarp.tools.dev import carry
-
-  ref_out, ref_table = reference
-  out, log_path = tmp_path / "m0" / "sweep", tmp_path / "log.txt"
-  codes = []
-  for k, budget in enumerate(_STOP_BUDGETS):
-    codes.append(_run(_cmd(spec_file, out, "--corun", "2", "--stop-after", str(budget)), log_path))
-    if codes[-1] != 3:
-      break
-    carry.pack(out, tmp_path / f"pack{k}", piece_mib=0.5)
-    calls = []
-    for j in range(100):
-      calls.append(tmp_path / f"call{k}_{j}")
-      if carry.send(tmp_path / f"pack{k}", calls[-1], max_mib=1, max_files=2) == 0:
-        break
-    got = carry.gather(tuple(calls), "sweep", tmp_path / f"gathered{k}")
-    new = tmp_path / f"m{k + 1}" / "sweep"
-    carry.unpack(got.parent, new)
-    shutil.rmtree(out.parent)
-    out = new
+def test_sweep_carried_between_machines_resumes_to_the_reference_results(reference, carried_corun):
+  """The sweep of `carried_corun`, carried to a new folder after every call that stopped: the runs
+  resume from the carried checkpoints, and the results equal the reference's."""
+  _, ref_table = reference
+  out, codes, log_path = carried_corun
   assert codes[-1] == 0 and 3 in codes, (codes, _log_tail(log_path))
+  assert out.parent.name == f"m{len(codes) - 1}"  # the last call ran in the last carried folder
   _assert_completed_once(out)
   pops = sorted((out / "pops").glob("p*"))
   resumed = [a["resumed_from"] for d in pops for a in sweep.read_attempts(d) if a["resumed_from"] is not None]
@@ -670,22 +683,31 @@ def test_sweep_written_before_the_study_package_resumes(tmp_path):
   assert sorted(set(table["env_steps"].to_pylist())) == [80, 160, 240, 320]
 
 
-@pytest.mark.parametrize("corun", ["1", "2"])
-def test_ctrl_c_checkpoints_the_workers_then_resumes_to_the_reference_results(
-  reference, spec_file, tmp_path, corun
-):
-  """Ctrl-C (SIGINT to the driver's process group, as a terminal sends it) mid-run: each worker
-  checkpoints at its current step and exits 130 with a line saying so, the driver exits 130 with
-  the command that resumes, no failure is counted, and the rerun ends at the reference results."""
-  ref_out, ref_table = reference
-  out, log_path = tmp_path / "sweep", tmp_path / "log.txt"
-  with open(log_path, "wb") as f:
+def _sigint_stops(out) -> set[tuple[str, int]]:
+  """(population, env step) of each "SIGINT at env step" line in the workers' logs (a co-run
+  worker logs in its first population's)."""
+  stops = set()
+  for log_file in sorted(Path(out).glob("pops/*/worker.log")):
+    for ln in log_file.read_text().splitlines():
+      if ": SIGINT at env step " in ln:
+        stops.add((ln.split()[1].rstrip(":"), int(ln.split("at env step ")[1].split(":")[0])))
+  return stops
+
+
+def _ctrl_c(spec_file, out, log_path, extra, ready) -> set[tuple[str, int]]:
+  """Starts the sweep, waits for `ready(out)`, sends Ctrl-C (SIGINT to the driver's process group, as
+  a terminal sends it) and checks what follows: each worker checkpoints at its current step and
+  logs so, the driver exits 130 with the command that resumes, no failure is counted. Returns the
+  (population, step) stops of this call."""
+  before = _sigint_stops(out)
+  size = log_path.stat().st_size if log_path.exists() else 0
+  with open(log_path, "ab") as f:
     proc = subprocess.Popen(
-      _cmd(spec_file, out, "--corun", corun), stdout=f, stderr=subprocess.STDOUT, start_new_session=True
+      _cmd(spec_file, out, *extra), stdout=f, stderr=subprocess.STDOUT, start_new_session=True
     )
   try:
     t0 = time.monotonic()
-    while not list(out.glob("pops/*/run/checkpoints/ckpt-*.ckpt")):  # a worker is training
+    while not ready(out):
       assert proc.poll() is None, _log_tail(log_path)
       assert time.monotonic() - t0 < 300
       time.sleep(0.05)
@@ -695,28 +717,48 @@ def test_ctrl_c_checkpoints_the_workers_then_resumes_to_the_reference_results(
     if proc.poll() is None:
       os.killpg(proc.pid, signal.SIGKILL)
       proc.wait()
-  text = _log_tail(log_path)
+  text = log_path.read_bytes()[size:].decode(errors="replace")
   assert (
     "bitterwarp-sweep: SIGINT: running populations checkpointed and stopped; resume with: bitterwarp-sweep "
     in text
   )
   assert "Traceback" not in text
-  stopped = []
-  for log_file in sorted(out.glob("pops/*/worker.log")):  # a co-run worker logs in its first population's
-    lines = [ln for ln in log_file.read_text().splitlines() if ": SIGINT at env step " in ln]
-    for ln in lines:
-      step = int(ln.split("at env step ")[1].split(":")[0])
-      pop = ln.split()[1].rstrip(":")
-      names = _ckpt_names(out / "pops" / pop)
-      assert f"ckpt-{step:012d}.ckpt" in names  # the checkpoint of the signal's step
-      stopped.append(step)
-  assert stopped and all(0 < s < STEPS for s in stopped), stopped
+  stops = _sigint_stops(out) - before
+  for pop, step in stops:
+    assert f"ckpt-{step:012d}.ckpt" in _ckpt_names(out / "pops" / pop)  # the checkpoint of the signal's step
+  assert {pop for pop, _ in stops} == {"p0000", "p0001"} and all(0 < s < STEPS for _, s in stops), stops
   led = _ledger(out)
   try:
     assert all(p["failures"] == 0 and p["status"] != "running" for p in led.populations())
   finally:
     led.close()
-  assert _run(_cmd(spec_file, out), log_path) == 0, _log_tail(log_path)
+  return stops
+
+
+def _newest_steps(out) -> dict[str, int]:
+  steps: dict[str, int] = {}
+  for p in Path(out).glob("pops/*/run/checkpoints/ckpt-*.ckpt"):
+    pop = p.parents[2].name
+    steps[pop] = max(steps.get(pop, 0), int(p.name[5:-5]))
+  return steps
+
+
+def test_ctrl_c_checkpoints_the_workers_then_resumes_to_the_reference_results(reference, spec_file, tmp_path):
+  """Ctrl-C mid-run, twice: first while one worker co-runs both populations (`--corun 2`), then,
+  resumed, while each population has a worker of its own (`--workers 2`); each time every worker
+  checkpoints at its current step and exits 130 (`_ctrl_c`). The rerun ends at the reference results."""
+  ref_out, ref_table = reference
+  out, log_path = tmp_path / "sweep", tmp_path / "log.txt"
+  # Both populations are training: each has a checkpoint.
+  first = _ctrl_c(spec_file, out, log_path, ["--corun", "2"], lambda o: len(_newest_steps(o)) == 2)
+  at = dict(first)
+  # Both resumed populations have trained past where they stopped.
+  later = lambda o: all(_newest_steps(o).get(p, 0) > s for p, s in at.items())  # noqa: E731
+  second = _ctrl_c(spec_file, out, log_path, ["--workers", "2"], later)
+  assert all(s > at[p] for p, s in second), (first, second)
+  pids = {p: [a["pid"] for a in sweep.read_attempts(out / "pops" / p)] for p in ("p0000", "p0001")}
+  assert pids["p0000"][0] == pids["p0001"][0] and pids["p0000"][1] != pids["p0001"][1], pids  # one, then two
+  assert _run(_cmd(spec_file, out, "--workers", "2"), log_path) == 0, _log_tail(log_path)
   _assert_tables_equal(sweep.read_results(out), ref_table)
 
 
