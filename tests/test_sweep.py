@@ -534,17 +534,12 @@ def test_ray_backend_survives_a_killed_worker(reference, spec_file, tmp_path):
     assert conn.execute("SELECT SUM(attempts) FROM populations").fetchone()[0] == 3
 
 
-# `--stop-after` budgets (s) of successive calls, until one stops mid-run with a checkpoint; the
-# call after it has none and runs to the end. They double, so each call gets further than the
-# last whatever the CPU: worker start-up (imports, kernel load, restore) takes most of a 12 s call
-# on a slow one, and a fixed 12 s left 12 calls short of the end (CI, 2026-12-18). The first is
-# far below the grid's run time, so at least one call stops mid-run on a fast CPU too.
-_STOP_BUDGETS = (12, 24, 48, 96, 192, 384)
-
-
-def _mid_run_checkpoint(out) -> bool:
-  steps = [int(p.name[5:-5]) for p in Path(out).glob("pops/*/run/checkpoints/ckpt-*.ckpt")]
-  return any(0 < s < STEPS for s in steps)
+def _start_up_s(out, budget: float) -> float:
+  """Seconds from the start of the last call's `--stop-after` clock to its worker's first iteration
+  (the attempt record follows the trainer's build; task.json holds the deadline)."""
+  pops = sorted(Path(out).glob("pops/p*"))
+  stop_at = json.loads((pops[0] / "task.json").read_text())["stop_at"]
+  return max(sweep.read_attempts(d)[-1]["time"] for d in pops) - (stop_at - budget)
 
 
 @pytest.fixture(scope="module")
@@ -553,17 +548,26 @@ def carried_corun(reference, spec_file, tmp_path_factory):
   it: both populations co-run in one worker (`--corun 2`); each call that stops at `--stop-after`
   (exit 3) is followed by packing the sweep folder (`tools.dev.carry`), sending it back in pieces
   of at most 2 files a call, gathering them and unpacking them into a new folder (the next
-  machine), and the old one is deleted. Returns (the last folder, the calls' exit codes, the log)."""
+  machine), and the old one is deleted. Returns (the last folder, the calls' exit codes, the log).
+
+  The calls' deadlines, whatever the CPU: the first (1 s) passes while the worker starts (imports,
+  kernel load), so it stops after its first iteration, mid-run; the second is twice the first's
+  start-up, so it stops mid-training where training takes longer than start-up (it may also run
+  to the end); the third has none. A fixed first budget of 12 s ran the whole grid without a stop
+  on an idle CPU, and went mostly to start-up on a slow one.
+  """
   from bitterwarp.tools.dev import carry
 
   tmp = tmp_path_factory.mktemp("carried")
   out, log_path = tmp / "m0" / "sweep", tmp / "log.txt"
-  codes = []
-  for k, budget in enumerate(_STOP_BUDGETS):
-    stop = [] if 3 in codes and _mid_run_checkpoint(out) else ["--stop-after", str(budget)]
+  codes, budgets, budget = [], [], 1.0
+  for k in range(3):
+    stop = ["--stop-after", f"{budget:.1f}"] if budget else []
     codes.append(_run(_cmd(spec_file, out, "--corun", "2", *stop), log_path))
+    budgets.append(budget)
     if codes[-1] != 3:
       break
+    budget = 2 * _start_up_s(out, budget) if k == 0 else 0
     carry.pack(out, tmp / f"pack{k}", piece_mib=0.5)
     calls = []
     for j in range(100):
@@ -575,6 +579,7 @@ def carried_corun(reference, spec_file, tmp_path_factory):
     carry.unpack(got.parent, new)
     shutil.rmtree(out.parent)
     out = new
+  print(f"\ncarried co-run sweep: --stop-after {budgets} (0: none), exit codes {codes}")
   return out, codes, log_path
 
 
@@ -736,6 +741,7 @@ def _ctrl_c(spec_file, out, log_path, extra, ready) -> set[tuple[str, int]]:
 
 
 def _newest_steps(out) -> dict[str, int]:
+  """The env step of each population's newest checkpoint (populations with one)."""
   steps: dict[str, int] = {}
   for p in Path(out).glob("pops/*/run/checkpoints/ckpt-*.ckpt"):
     pop = p.parents[2].name
