@@ -80,7 +80,7 @@ def ref_capture(env, obs: np.ndarray, layout: Layout = DEFAULT_LAYOUT) -> RefSta
   """The env's current state; `obs` is the observation the env returned at it."""
   ep = {k: copy.deepcopy(getattr(env, k)) for k in EPISODE_ATTRS}
   extra = copy.deepcopy(layout.ref_episode(env)) if layout.ref_episode else {}
-  return RefState(copy.deepcopy(env.data), np.array(obs[18:36], dtype=np.float64), ep, extra)
+  return RefState(parity.snapshot(env.model, env.data), np.array(obs[18:36], dtype=np.float64), ep, extra)
 
 
 def ref_load(env, s: RefState, layout: Layout = DEFAULT_LAYOUT) -> None:
@@ -394,7 +394,7 @@ def _ref_reward_at(
   env, world: World, i: int, s: RefState, action: np.ndarray, layout: Layout = DEFAULT_LAYOUT
 ) -> tuple[float, float]:
   """metaworld's reward and success on world i's current state (after a step)."""
-  d = copy.deepcopy(s.data)
+  d = parity.snapshot(env.model, s.data)
   for k in ("qpos", "qvel", "ctrl", "qacc_warmstart"):
     getattr(d, k)[:] = getattr(world.d, k).numpy()[i]
   d.mocap_pos[:] = world.d.mocap_pos.numpy()[i]

@@ -15,7 +15,6 @@ is made from those files).
 
 from __future__ import annotations
 
-import copy
 import json
 import os
 
@@ -64,6 +63,27 @@ def dm_load(env, data: mujoco.MjData) -> None:
   mujoco.mj_forward(env.physics.model.ptr, d)
 
 
+_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def snapshot(m: mujoco.MjModel, d: mujoco.MjData) -> mujoco.MjData:
+  """d's state in a fresh MjData, forwarded: what `copy.deepcopy(d)` gives a loader.
+
+  A deepcopy writes the whole arena (13 MB for acrobot, 48 MB for dog), so a few hundred saved states
+  held gigabytes; a fresh MjData touches only what mj_forward writes. The full integration state
+  (time, qpos, qvel, act, warm start, ctrl, applied forces, mocap) is copied, and so is sensordata,
+  which `World.load_mujoco_states` reads as it is (after a reset, dm_control's forward ran with
+  actuation disabled); the other derived fields are mj_forward's at that state.
+  """
+  state = np.empty(mujoco.mj_stateSize(m, _STATE))
+  mujoco.mj_getState(m, d, state, _STATE)
+  out = mujoco.MjData(m)
+  mujoco.mj_setState(m, out, state, _STATE)
+  mujoco.mj_forward(m, out)
+  out.sensordata[:] = d.sensordata
+  return out
+
+
 def collect_states(env, n: int, seed: int, every: int = 7, perturb=None) -> list[mujoco.MjData]:
   """n states from random-action rollouts of the reference (on and off the start distribution).
 
@@ -80,7 +100,7 @@ def collect_states(env, n: int, seed: int, every: int = 7, perturb=None) -> list
       if perturb is not None and t > 0 and rng.random() < 0.3:
         perturb(rng, env.physics)
         mujoco.mj_forward(env.physics.model.ptr, env.physics.data.ptr)
-      states.append(copy.deepcopy(env.physics.data.ptr))
+      states.append(snapshot(env.physics.model.ptr, env.physics.data.ptr))
     ts = env.step(rng.uniform(spec.minimum, spec.maximum))
     t += 1
     if ts.last():

@@ -7,7 +7,6 @@ ONE_STEP_STATES = 400, ROLLOUT_WORLD_EPISODES = ROLLOUT_DM_EPISODES = 100 at ROL
 sizes are `rollout_refs.REFS`'s, recorded by `python -m tools.dev.record_refs`), INITIAL_RESETS = 2000.
 """
 
-import copy
 
 import mujoco
 import numpy as np
@@ -55,7 +54,7 @@ def test_reset_observation(task):
   states = []
   for _ in range(40):
     env.reset()
-    states.append(copy.deepcopy(env.physics.data.ptr))
+    states.append(parity.snapshot(env.physics.model.ptr, env.physics.data.ptr))
   parity.write_report(NAME, {"reset": parity.check_reset_obs(task, env, states)})
 
 

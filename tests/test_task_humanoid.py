@@ -81,7 +81,7 @@ def test_reset_observation(task):
   states = []
   for _ in range(40):
     env.reset()
-    states.append(parity.copy.deepcopy(env.physics.data.ptr))
+    states.append(parity.snapshot(env.physics.model.ptr, env.physics.data.ptr))
   parity.write_report(NAME, {"reset": parity.check_reset_obs(task, env, states)})
 
 

@@ -1,6 +1,5 @@
 """quadruped-run against dm_control's quadruped.run on the same states."""
 
-import copy
 import os
 import time
 
@@ -71,7 +70,7 @@ def _dm_resets(env, n: int) -> list:
   states = []
   for _ in range(n):
     env.reset()
-    states.append(copy.deepcopy(env.physics.data.ptr))
+    states.append(parity.snapshot(env.physics.model.ptr, env.physics.data.ptr))
   return states
 
 
