@@ -394,7 +394,8 @@ def _ref_reward_at(
   env, world: World, i: int, s: RefState, action: np.ndarray, layout: Layout = DEFAULT_LAYOUT
 ) -> tuple[float, float]:
   """metaworld's reward and success on world i's current state (after a step)."""
-  d = parity.snapshot(env.model, s.data)
+  d = mujoco.MjData(env.model)  # what ref_load reads: world i's state at the saved state's time
+  d.time = s.data.time
   for k in ("qpos", "qvel", "ctrl", "qacc_warmstart"):
     getattr(d, k)[:] = getattr(world.d, k).numpy()[i]
   d.mocap_pos[:] = world.d.mocap_pos.numpy()[i]

@@ -7,7 +7,6 @@ ONE_STEP_STATES = 400, ROLLOUT_WORLD_EPISODES = ROLLOUT_DM_EPISODES = 100 at ROL
 sizes are `rollout_refs.REFS`'s, recorded by `python -m tools.dev.record_refs`), INITIAL_RESETS = 2000.
 """
 
-
 import mujoco
 import numpy as np
 import pytest
