@@ -503,7 +503,7 @@ def check_rollouts(task, pol, episodes: int, ref: dict, seed: int = 5) -> dict:
       "success_world": float(sw.mean()),
       "success_ref": float(sd.mean()),
     }
-    ci = _paired_ci if paired else parity.bootstrap_diff_ci
+    ci = parity.paired_diff_ci if paired else parity.bootstrap_diff_ci
     lo, hi = ci(rw, rd)
     rep["return_ci99"] = [lo, hi]
     if paired:
@@ -517,14 +517,6 @@ def check_rollouts(task, pol, episodes: int, ref: dict, seed: int = 5) -> dict:
       assert sw.mean() == sd.mean(), (k, rep, ref["note"])
     report[k] = rep
   return report
-
-
-def _paired_ci(a: np.ndarray, b: np.ndarray, alpha: float = 0.01, n: int = 10000, seed: int = 0):
-  """Percentile bootstrap CI of mean(a - b) over paired samples."""
-  d = np.asarray(a) - np.asarray(b)
-  rng = np.random.default_rng(seed)
-  m = rng.choice(d, size=(n, d.size)).mean(axis=1)
-  return float(np.quantile(m, alpha / 2)), float(np.quantile(m, 1 - alpha / 2))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -338,6 +338,14 @@ def bootstrap_diff_ci(a: np.ndarray, b: np.ndarray, alpha: float = 0.01, n: int 
   return float(np.quantile(diff, alpha / 2)), float(np.quantile(diff, 1 - alpha / 2))
 
 
+def paired_diff_ci(a: np.ndarray, b: np.ndarray, alpha: float = 0.01, n: int = 10000, seed: int = 0):
+  """Percentile bootstrap CI of mean(a - b) over paired samples."""
+  d = np.asarray(a) - np.asarray(b)
+  rng = np.random.default_rng(seed)
+  m = rng.choice(d, size=(n, d.size)).mean(axis=1)
+  return float(np.quantile(m, alpha / 2)), float(np.quantile(m, 1 - alpha / 2))
+
+
 def random_returns_world(task, episodes: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Returns, lengths and truncation flags of `episodes` uniform-random episodes (one per world)."""
   world = World(task, episodes, device="cpu", seed=seed, on_overflow="raise")

@@ -33,7 +33,6 @@ of the task pooled (returns joined; the divergence stays per batch).
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import os
@@ -116,7 +115,7 @@ def _reset_states(env, n: int, seed: int) -> list[mujoco.MjData]:
   states = []
   for _ in range(n):
     env.reset()
-    states.append(copy.deepcopy(env.physics.data.ptr))
+    states.append(parity.snapshot(env.physics.model.ptr, env.physics.data.ptr))
   return states
 
 
@@ -184,15 +183,14 @@ def run_dm(task, states, policy: Policy, steps: int, f32: bool) -> dict[str, np.
   return out
 
 
-def _paired(d: np.ndarray, seed: int = 0, n: int = 10000) -> dict:
-  """Mean, spread and percentile-bootstrap 99% CI of the mean of paired differences."""
-  rng = np.random.default_rng(seed)
-  boot = rng.choice(d, size=(n, d.size)).mean(axis=1)
+def _paired(a: np.ndarray, b: np.ndarray) -> dict:
+  """Mean, spread and percentile-bootstrap 99% CI (`parity.paired_diff_ci`) of the paired a - b."""
+  d = a - b
   return {
     "mean": float(d.mean()),
     "std": float(d.std(ddof=1)),
     "mean_abs": float(np.abs(d).mean()),
-    "ci99": [float(np.quantile(boot, 0.005)), float(np.quantile(boot, 0.995))],
+    "ci99": list(parity.paired_diff_ci(a, b)),
   }
 
 
@@ -215,11 +213,11 @@ def summarize(returns: dict[str, np.ndarray], motion: dict[str, dict[str, float]
     "world_minus_dm_ci99": [lo, hi],
     "zero_inside": bool(lo <= 0.0 <= hi),
     "dm_f32_minus_dm_ci99": [lo32, hi32],
-    "paired_world_minus_dm": _paired(w - c),
-    "paired_dm_f32_minus_dm": _paired(c32 - c),
+    "paired_world_minus_dm": _paired(w, c),
+    "paired_dm_f32_minus_dm": _paired(c32, c),
     # Any perturbation of a start parts from C alike (W - C and C32 - C correlate): W against C32 is
     # the World against dm_control's own chaos.
-    "paired_world_minus_dm_f32": _paired(w - c32),
+    "paired_world_minus_dm_f32": _paired(w, c32),
     "returns": {k: np.asarray(returns[k]).tolist() for k in _SIDES},
   }
 
