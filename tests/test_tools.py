@@ -355,3 +355,21 @@ def test_bench_noslip_variants_side_by_side(tmp_path, monkeypatch, capsys):
   assert not noslip.installed()  # put back after the tiled rows
   with pytest.raises(SystemExit, match="--noslip takes"):
     bench.main(argv[:-2] + ["--noslip", "fast"])
+
+
+def test_bench_saves_each_row_as_it_ends():
+  # A GPU call stopped at its time limit keeps the rows it finished: `save` sees every one.
+  cfg = bench.Config(
+    tasks=(TASK,),
+    nworlds=(1, 2),
+    steps=1,
+    repeats=1,
+    warmup=1,
+    device="cpu",
+    skip_dm_control=True,
+    uncaptured=False,
+  )
+  seen = []
+  result = bench.run(cfg, save=lambda r: seen.append([(row["task"], row["nworld"]) for row in r["rows"]]))
+  assert seen == [[(TASK, 1)], [(TASK, 1), (TASK, 2)]]
+  assert len(result["rows"]) == 2

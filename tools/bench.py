@@ -414,8 +414,17 @@ def bench_reference(task_name: str, cfg: Config) -> dict:
   return out
 
 
-def run(cfg: Config, argv: Sequence[str] | None = None, log: Callable[[str], None] | None = None) -> dict:
-  """Runs the whole benchmark; returns {"env": ..., "rows": [...], "reference": [...]}."""
+def run(
+  cfg: Config,
+  argv: Sequence[str] | None = None,
+  log: Callable[[str], None] | None = None,
+  save: Callable[[dict], None] | None = None,
+) -> dict:
+  """Runs the whole benchmark; returns {"env": ..., "rows": [...], "reference": [...]}.
+
+  `save`, if given, gets the result so far after every row, so a run stopped part-way keeps the
+  rows it finished.
+  """
   device = resolve_device(cfg.device)
   names = list(cfg.tasks) or task_registry.names()
   unknown = [n for n in names if n not in task_registry.names()]
@@ -441,8 +450,13 @@ def run(cfg: Config, argv: Sequence[str] | None = None, log: Callable[[str], Non
         row["noslip"] = variant
         gc.collect()  # a World holds reference cycles; free its device memory before the next one
         result["rows"].append(row)
-        rate = fmt(row["env_phys_steps_per_s"])
-        log(f"{name} nworld={n} noslip={variant}: env {rate} phys steps/s ({time.perf_counter() - t0:.0f} s)")
+        phys = row.get("env_over_physics", float("nan"))
+        log(
+          f"{name} nworld={n} noslip={variant}: env {fmt(row['env_phys_steps_per_s'])} phys steps/s, "
+          f"env/raw {row['env_over_raw']:.2f}, env/physics {phys:.2f} ({time.perf_counter() - t0:.0f} s)"
+        )
+        if save is not None:
+          save(result)
     if device.is_cpu and not cfg.skip_dm_control:
       result["reference"].append(bench_reference(name, cfg))
   return result
@@ -552,14 +566,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     raise SystemExit(
       f"bitterwarp-bench: error: unknown tasks {unknown}; valid: {', '.join(task_registry.names())}"
     )
+  save = None
+  if cfg.out is not None:
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+
+    def save(result: dict) -> None:
+      cfg.out.write_text(json.dumps(result, indent=2) + "\n")
+
   try:
-    result = run(cfg, argv)
+    result = run(cfg, argv, save=save)
   except ValueError as e:
     raise SystemExit(f"bitterwarp-bench: {e}") from None
   print(markdown(result))
-  if cfg.out is not None:
-    cfg.out.parent.mkdir(parents=True, exist_ok=True)
-    cfg.out.write_text(json.dumps(result, indent=2) + "\n")
+  if save is not None:
+    save(result)
   return 0
 
 
