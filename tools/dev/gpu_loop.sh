@@ -11,6 +11,7 @@
 #   bash tools/dev/gpu_loop.sh curves     # the DMC curve grid to 200k steps, in the background
 #   bash tools/dev/gpu_loop.sh envbench dmc|dog|mw   # env step vs raw mujoco_warp, same states, both
 #                                         # noslip passes; dog adds its profile with each pass
+#                                         # (LIMIT: the bench's limit in s; PROFILE_LIMIT: each profile's)
 # .device/6 holds the Warp kernels compiled here ahead of time (`python -m tools.aot_cache --tasks
 # hopper-hop acrobot-swingup humanoid-walk cartpole-swingup --out .device/6`).
 set -u -o pipefail
@@ -82,8 +83,8 @@ envbench)
     --steps 10 --repeats 3 --warmup 3 --nworlds 16 1024 8192 --noslip mujoco_warp tiled \
     --out "$OUT/envbench_$2.json" --tasks $tasks
   if [[ $2 == dog ]]; then
-    for v in mujoco_warp tiled; do
-      TAIL=25 run "profile_dog_$v" 120 python -m tools.profile --device cuda:0 --task dog-run --nworld 1024 \
+    for v in tiled mujoco_warp; do
+      TAIL=25 run "profile_dog_$v" "${PROFILE_LIMIT:-120}" python -m tools.profile --device cuda:0 --task dog-run --nworld 1024 \
         --steps 3 --repeats 3 --warmup 2 --top 15 --noslip $v --out "$OUT/profile_dog_$v.json"
     done
   fi
