@@ -11,7 +11,8 @@
 #   bash tools/dev/gpu_loop.sh curves     # the DMC curve grid to 200k steps, in the background
 #   bash tools/dev/gpu_loop.sh envbench dmc|dog|mw   # env step vs raw mujoco_warp, same states, both
 #                                         # noslip passes; dog adds its profile with each pass
-#                                         # (LIMIT: the bench's limit in s; PROFILE_LIMIT: each profile's)
+#                                         # (LIMIT: the bench's limit in s; PROFILE_LIMIT: each profile's;
+#                                         # NWORLDS: the world counts, in order)
 # .device/6 holds the Warp kernels compiled here ahead of time (`python -m tools.aot_cache --tasks
 # hopper-hop acrobot-swingup humanoid-walk cartpole-swingup --out .device/6`).
 set -u -o pipefail
@@ -80,7 +81,7 @@ envbench)
   esac
   # shellcheck disable=SC2086
   run "envbench_$2" "${LIMIT:-500}" python -m tools.bench --device cuda:0 --skip-dm-control --no-uncaptured \
-    --steps 10 --repeats 3 --warmup 3 --nworlds 16 1024 8192 --noslip mujoco_warp tiled \
+    --steps 10 --repeats 3 --warmup 3 --nworlds ${NWORLDS:-16 1024 8192} --noslip mujoco_warp tiled \
     --out "$OUT/envbench_$2.json" --tasks $tasks
   if [[ $2 == dog ]]; then
     for v in tiled mujoco_warp; do
