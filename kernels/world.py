@@ -11,10 +11,13 @@ the physics is n full steps; with RK4, as acrobot's, dm_control runs n `mj_step`
 `mj_step1`). The dm_control tasks (`task.split_step`) that do not use RK4 step exactly so:
 `mjw.step2`, n - 1 `mjw.step`, `mjw.step1`. The other tasks (MetaWorld, whose reference steps
 `mj_step` n times) run `mjw.step` n times, then `mjw.step1` for the observation: one
-position/velocity pass more. A task whose observation and reward read body and site poses only
-(`task.obs_pass = "kinematics"`: acrobot, cartpole, both RK4 and without sensors) gets
-`mjw.kinematics` there instead: the same values it reads, without the rest of `step1`, which the
-next step's first `mjw.step` recomputes anyway.
+position/velocity pass more. A task whose observation and reward read body, site and geom poses only
+(`task.obs_pass = "kinematics"`: acrobot and cartpole, both RK4, and MetaWorld; none has sensors)
+gets `mjw.kinematics` there instead: the same values it reads, without the rest of `step1`, which
+the next step's first `mjw.step` recomputes anyway. The one thing that step reads from the last
+velocity pass is `cvel` and `cdof_dot`, in the rows of connect and weld equalities (MetaWorld's
+mocap weld); for such models `mjw.com_pos` and `mjw.com_vel` follow the pose pass, so the physics
+stays that of n full steps and a `step1`, bit for bit.
 
 mujoco_warp's `step1` zeroes `sensordata`, while C MuJoCo keeps the acceleration-stage sensors of
 the last `mj_step2`; we save them before `step1` and put them back, so touch/force/accelerometer
@@ -346,19 +349,6 @@ def _gather_rows(
     dst_out[worldid, i] = src_in[j, i]
 
 
-@wp.kernel(enable_backward=False)
-def _copy_rows_masked(
-  # Data in:
-  mask_in: wp.array[bool],
-  src_in: wp.array2d(dtype=Any),
-  # Data out:
-  dst_out: wp.array2d(dtype=Any),
-):
-  worldid, i = wp.tid()
-  if mask_in[worldid]:
-    dst_out[worldid, i] = src_in[worldid, i]
-
-
 # Threads per world of the whole-world copies (a reset touches few worlds; rows are short).
 _COPY_LANES = 32
 
@@ -384,9 +374,10 @@ def _copy_world_rows(
   dst_ptr_in: wp.array[wp.uint64],
   row_bytes_in: wp.array[int],
 ):
-  """Row `worldid` of every per-world array of one Data into another's, for the masked worlds.
+  """Row `worldid` of every array pair of a copy table, for the masked worlds.
 
-  One launch for all of mujoco_warp's per-world arrays (about a hundred): array f is the
+  One launch for all of mujoco_warp's per-world arrays (about a hundred; a split step's reset),
+  or for the pairs a reset copies beside the state (`_collect_reset_pairs`): array f is the
   contiguous (nworld, row_bytes[f]) block at src_ptr[f] / dst_ptr[f]; rows of a multiple of 4
   bytes move as 32-bit words, others as bytes.
   """
@@ -590,6 +581,7 @@ class World:
     if self.obs_pass == "kinematics" and (self.split_step or mjm.nsensordata):
       # A split step starts from a full step1; sensors need step1's sensor passes.
       self.obs_pass = "step1"
+    self._eq_reads_cvel = _eq_reads_cvel(mjm)
     n = nworld
     with wp.ScopedDevice(self.device):
       # put_model_kwargs(nworld=...): e.g. per-world `batch_sizes` for a model field that a task
@@ -657,6 +649,13 @@ class World:
     self._steps_since_sync = 0
     self.task.prepare(self)
     self._reset_pairs = self._collect_reset_pairs()
+    # What a reset copies beside `_load_initial` (and a split step's Data copy), in one launch.
+    pairs = [
+      (src, dst, int(dst.shape[1] * wp.types.type_size_in_bytes(dst.dtype)))
+      for src, dst in self._reset_pairs
+      if not (self.split_step and dst.ptr in self._world_copy.dst_ptrs)  # moved with the Data
+    ]
+    self._pair_copy = _table(pairs, self.d.qpos.device) if pairs else None
     self.reset()
     if self._capture:
       # Compile and load every kernel outside the capture, then start again from a fresh reset.
@@ -731,6 +730,9 @@ class World:
     )
     if self.obs_pass == "kinematics":
       mjw.kinematics(m, d)
+      if self._eq_reads_cvel:  # the next step's connect/weld rows read cvel and cdof_dot
+        mjw.com_pos(m, d)
+        mjw.com_vel(m, d)
     else:
       self._step1_keep_acc_sensors()
 
@@ -801,10 +803,11 @@ class World:
         self.counters,
       ],
     )
-    for src, dst in self._reset_pairs:
-      if self.split_step and dst.ptr in self._world_copy.dst_ptrs:
-        continue  # a Data array: `_copy_pool_worlds` moved it
-      wp.launch(_copy_rows_masked, dim=dst.shape, inputs=[mask, src], outputs=[dst])
+    pc = self._pair_copy
+    if pc is not None:
+      wp.launch(
+        _copy_world_rows, dim=(self.nworld, _COPY_LANES), inputs=[mask, pc.src_ptr, pc.dst_ptr, pc.row_bytes]
+      )
     self.task.on_reset(self, mask)
 
   def _copy_pool_worlds(self, mask: wp.array) -> None:
@@ -1383,14 +1386,19 @@ def _rows(a: wp.array) -> wp.array:
   return wp.array(ptr=a.ptr, dtype=scalar, shape=(a.shape[0], max(k, 1)), device=a.device, copy=False)
 
 
+def _eq_reads_cvel(mjm: mujoco.MjModel) -> bool:
+  """Whether the position pass reads the last velocity pass (`cvel`, `cdof_dot`): the rows of
+  connect and weld equalities do."""
+  return bool(np.isin(np.asarray(mjm.eq_type), [mujoco.mjtEq.mjEQ_CONNECT, mujoco.mjtEq.mjEQ_WELD]).any())
+
+
 def _split_step_default(task, mjm: mujoco.MjModel) -> bool:
   """The task's `split_step`, except for RK4 (dm_control itself then runs n `mj_step` and an
   `mj_step1`: `Physics._step_with_up_to_date_position_velocity_locations`) and where
   connect/weld equalities make the position pass read `cvel`."""
   if not getattr(task, "split_step", False) or mjm.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
     return False
-  eq = np.asarray(mjm.eq_type)
-  return not np.isin(eq, [mujoco.mjtEq.mjEQ_CONNECT, mujoco.mjtEq.mjEQ_WELD]).any()
+  return not _eq_reads_cvel(mjm)
 
 
 @dataclasses.dataclass

@@ -453,6 +453,9 @@ class MetaWorldTask(Task):
   EP_FIELDS: tuple[str, ...] = ()
   NCONMAX: int = 64
   NJMAX: int = 256
+  # The observation, reward and success read body, site and geom poses (and qpos/qvel) only, and
+  # the models have no sensors: the pose pass replaces step1 after the substeps.
+  obs_pass = "kinematics"
 
   def __init__(self, name: str, nconmax: int | None = None, njmax: int | None = None):
     self.model = load_model(self.XML)

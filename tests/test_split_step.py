@@ -93,9 +93,12 @@ def test_split_step_resume_after_reset_bit_exact():
     _assert_same(a, b)
 
 
-@pytest.mark.parametrize("name", ["acrobot-swingup", "cartpole-swingup"])
+@pytest.mark.parametrize(
+  "name", ["acrobot-swingup", "cartpole-swingup", "mw-reach", "mw-coffee-push", "mw-hand-insert"]
+)
 def test_kinematics_obs_pass_equals_step1(name):
-  # acrobot and cartpole read poses only: the pose pass in place of step1 changes no output.
+  # acrobot, cartpole and MetaWorld read poses only: the pose pass in place of step1 changes no
+  # output (coffee-push: a per-world model field; hand-insert: box-box contacts, a grasp).
   ref_task, new_task = tasks.make(name), tasks.make(name)
   ref_task.obs_pass = "step1"
   ref = World(ref_task, 3, seed=5, episode_len=4)
@@ -112,3 +115,4 @@ def test_kinematics_obs_pass_equals_step1(name):
     _assert_same(ref, new)
     np.testing.assert_array_equal(new.d.xmat.numpy(), ref.d.xmat.numpy())
     np.testing.assert_array_equal(new.d.site_xpos.numpy(), ref.d.site_xpos.numpy())
+    np.testing.assert_array_equal(new.d.geom_xpos.numpy(), ref.d.geom_xpos.numpy())
