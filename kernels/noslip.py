@@ -9,14 +9,18 @@ memory. Everything after the factor is mujoco_warp's own kernels, launched exact
 `solver.noslip` launches them.
 
 `install()` puts `noslip` in place of mujoco_warp's (`mujoco_warp._src.solver.noslip`, which
-`solver.solve` calls after its main iterations when `opt.noslip_iterations > 0`). The tiled path
-runs only where it is written for: nv >= `MIN_NV`, no sleeping, not the discrete integrator; every
-other call goes to mujoco_warp's own `noslip`. The factor equals mujoco_warp's to float rounding
-(the sums run in another order), and so does the whole pass (tests/test_noslip.py).
+`solver.solve` calls after its main iterations when `opt.noslip_iterations > 0`). It is the
+default: `bitterwarp.kernels.world` installs it on import (dog's control step 1.5-2.3x faster on
+an H200, docs/benchmarks.md); `install(False)` or `installed_as(False)` puts mujoco_warp's back.
+The tiled path runs only where it is written for: nv >= `MIN_NV`, no sleeping, not the discrete
+integrator; every other call goes to mujoco_warp's own `noslip`. The factor equals mujoco_warp's
+to float rounding (the sums run in another order), and so does the whole pass
+(tests/test_noslip.py).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import warp as wp
@@ -228,3 +232,14 @@ def install(enable: bool = True) -> None:
 
 def installed() -> bool:
   return solver.noslip is noslip
+
+
+@contextlib.contextmanager
+def installed_as(tiled: bool):
+  """`install(tiled)` for the block, then the pass that was in place before."""
+  before = installed()
+  install(tiled)
+  try:
+    yield
+  finally:
+    install(before)

@@ -58,7 +58,11 @@ import numpy as np
 import torch
 import warp as wp
 
-from bitterwarp.kernels import rng
+from bitterwarp.kernels import noslip, rng
+
+# Every World's noslip pass factors the inertia matrix with one thread block per world
+# (kernels/noslip.py): mujoco_warp's pass to float rounding; dog's step 1.5-2.3x faster on an H200.
+noslip.install()
 
 # Overflow bits that mean a buffer was too small: these are errors. The solver's iteration
 # limits (ITERATIONS, LS_ITERATIONS) are only statistics.

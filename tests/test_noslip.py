@@ -64,10 +64,11 @@ def test_tiled_noslip_equals_mujoco_warp(world, monkeypatch):
     np.testing.assert_allclose(out[True][k], ref, rtol=1e-3, atol=1e-4 * (1 + np.abs(ref).max()), err_msg=k)
 
 
-def test_install_and_back():
-  noslip.install()
-  try:
-    assert noslip.installed() and solver.noslip is noslip.noslip
-  finally:
-    noslip.install(False)
-  assert not noslip.installed()
+def test_installed_by_default_and_back():
+  assert noslip.installed() and solver.noslip is noslip.noslip  # bitterwarp.kernels.world's default
+  with noslip.installed_as(False):
+    assert solver.noslip is noslip._MUJOCO_WARP_NOSLIP
+    with noslip.installed_as(True):
+      assert noslip.installed()
+    assert not noslip.installed()
+  assert noslip.installed()

@@ -352,7 +352,7 @@ def test_bench_noslip_variants_side_by_side(tmp_path, monkeypatch, capsys):
   assert sum(line.startswith(f"| {TASK} [noslip tiled] | 2 |") for line in table.splitlines()) == 1
   from bitterwarp.kernels import noslip
 
-  assert not noslip.installed()  # put back after the tiled rows
+  assert noslip.installed()  # the default, put back after the mujoco_warp rows
   with pytest.raises(SystemExit, match="--noslip takes"):
     bench.main(argv[:-2] + ["--noslip", "fast"])
 

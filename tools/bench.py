@@ -90,10 +90,11 @@ class Config:
   """control steps per timed repeat of the CPU references"""
   seed: int = 0
   """seed of the worlds and of the random controls"""
-  noslip: tuple[str, ...] = ("mujoco_warp",)
-  """noslip passes to time, side by side: "mujoco_warp" (its own) and/or "tiled"
-  (`bitterwarp.kernels.noslip`, installed for the env, raw and physics columns alike); "tiled"
-  runs only for tasks where it applies (noslip_iterations > 0, nv >= noslip.MIN_NV)"""
+  noslip: tuple[str, ...] = ("tiled",)
+  """noslip passes to time, side by side: "tiled" (`bitterwarp.kernels.noslip`, the World's
+  default) and/or "mujoco_warp" (its own), installed for the env, raw and physics columns alike;
+  a task where the tiled pass does not apply (noslip_iterations 0, nv < noslip.MIN_NV) gets one
+  "mujoco_warp" row"""
   out: pathlib.Path | None = None
   """write the results as JSON to this path"""
 
@@ -438,15 +439,13 @@ def run(
   result = {"env": environment(device, argv), "config": _jsonable(dataclasses.asdict(cfg)), "rows": []}
   result["reference"] = []
   for name in names:
-    variants = [v for v in cfg.noslip if v == "mujoco_warp" or _tiled_applies(name)]
+    # Where the tiled pass does not apply it is mujoco_warp's: one row, under that name.
+    variants = [v for v in cfg.noslip if v == "mujoco_warp" or _tiled_applies(name)] or ["mujoco_warp"]
     for n in nworlds:
       for variant in variants:
         t0 = time.perf_counter()
-        noslip_lib.install(variant == "tiled")
-        try:
+        with noslip_lib.installed_as(variant == "tiled"):
           row = bench_world(name, n, device, cfg)
-        finally:
-          noslip_lib.install(False)
         row["noslip"] = variant
         gc.collect()  # a World holds reference cycles; free its device memory before the next one
         result["rows"].append(row)

@@ -67,8 +67,9 @@ class Config:
   torch.profiler (CUPTI sees Warp's launches), on the CPU from the host launch timings"""
   out: pathlib.Path | None = None
   """write the results as JSON to this path"""
-  noslip: str = "mujoco_warp"
-  """noslip pass: "mujoco_warp" (its own) or "tiled" (`bitterwarp.kernels.noslip`)"""
+  noslip: str = "tiled"
+  """noslip pass: "tiled" (`bitterwarp.kernels.noslip`, the World's default) or "mujoco_warp"
+  (its own)"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -375,11 +376,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
   if cfg.noslip not in bench.NOSLIP_VARIANTS:
     raise SystemExit(f"bitterwarp-profile: error: --noslip takes one of {', '.join(bench.NOSLIP_VARIANTS)}")
-  noslip_lib.install(cfg.noslip == "tiled")
-  try:
+  with noslip_lib.installed_as(cfg.noslip == "tiled"):
     result = profile_step(cfg, argv)
-  finally:
-    noslip_lib.install(False)
   print(markdown(result, cfg.top))
   if cfg.trace is not None:
     print(f"\nChrome trace: {cfg.trace}", file=sys.stderr)
