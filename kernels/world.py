@@ -10,8 +10,8 @@ substeps, then `mj_step1` (the `mj_step2` finishes the `mj_step1` of the previou
 the physics is n full steps; with RK4, as acrobot's, dm_control runs n `mj_step` and an
 `mj_step1`). The dm_control tasks (`task.split_step`) that do not use RK4 step exactly so:
 `mjw.step2`, n - 1 `mjw.step`, `mjw.step1`. The other tasks (MetaWorld, whose reference steps
-`mj_step` n times) run `mjw.step` n times, then `mjw.step1` for the observation: one
-position/velocity pass more. A task whose observation and reward read body, site and geom poses only
+`mj_step` n times) run `mjw.step` n times, then a pass for the observation: `mjw.step1` by default,
+one position/velocity pass more. A task whose observation and reward read body, site and geom poses only
 (`task.obs_pass = "kinematics"`: acrobot and cartpole, both RK4, and MetaWorld; none has sensors)
 gets `mjw.kinematics` there instead: the same values it reads, without the rest of `step1`, which
 the next step's first `mjw.step` recomputes anyway. The one thing that step reads from the last
